@@ -1,0 +1,63 @@
+"""One-command developer tasks that need nothing but ``python3``.
+
+Usage:
+    python3 tasks.py demo [ARGS...]   create .venv, install, run ``rolling-bonxai demo``
+    python3 tasks.py test [ARGS...]   create .venv, install with dev tools, run every check
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+
+
+def _run(*cmd: str | Path) -> None:
+    print("+", " ".join(str(c) for c in cmd), flush=True)
+    subprocess.run([str(c) for c in cmd], check=True, cwd=ROOT)
+
+
+def _ensure_venv(*pip_args: str) -> None:
+    if not (BIN / "python").exists():
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    python = BIN / "python"
+    _run(python, "-m", "pip", "install", "--quiet", "--upgrade", "pip")
+    _run(python, "-m", "pip", "install", "--quiet", *pip_args)
+
+
+def demo(args: list[str]) -> None:
+    """Install the package (with plotting) and run the built-in demo."""
+    _ensure_venv("-e", ".[plot]")
+    _run(BIN / "rolling-bonxai", "demo", *args)
+
+
+def test(args: list[str]) -> None:
+    """Install the package with its dev tools and run format, lint, type and test checks."""
+    _ensure_venv("-e", ".[plot,bag]", "--group", "dev")
+    _run(BIN / "ruff", "format", "--check", "src", "tests", "benchmarks", "tasks.py")
+    _run(BIN / "ruff", "check", "src", "tests", "benchmarks", "tasks.py")
+    _run(BIN / "mypy")
+    _run(BIN / "python", "-m", "pytest", *args)
+
+
+def main() -> int:
+    """Dispatch ``demo`` or ``test``."""
+    if len(sys.argv) < 2 or sys.argv[1] not in {"demo", "test"}:
+        print(__doc__)
+        return 2
+    task = {"demo": demo, "test": test}[sys.argv[1]]
+    try:
+        task(sys.argv[2:])
+    except subprocess.CalledProcessError as err:
+        return err.returncode or 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,392 @@
+r"""Bonxai's binary grid format for ``Bonxai::Occupancy::CellOcc`` (SPEC C §1.3, A9).
+
+Byte-compatible with C++ ``Bonxai::Serialize`` / ``Bonxai::Deserialize`` for a
+``VoxelGrid<CellOcc>`` with inner bits 2 and leaf bits 3::
+
+    "Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(%lf)\n"   ASCII header line
+    uint32 root_count                                            little-endian
+    per root:  int32 x, y, z (root key, low 5 bits zero)
+               uint64 inner mask (1 word, bit n = inner slot n)
+               per set inner bit, ascending:
+                   uint64 leaf mask x 8 (bit n in word n >> 6, bit n & 63)
+                   per set leaf bit, ascending: int32 update_id, int32 logodds
+
+Root order is not significant to C++; we write roots sorted by (x, y, z) so the output is
+deterministic. The reader is strict where C++ is not: it raises
+:class:`~rolling_bonxai.errors.ChunkFormatError` on truncation, bad headers and absurd sizes,
+and bounds every count by the bytes that remain before allocating anything.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rolling_bonxai.errors import ChunkFormatError
+
+__all__ = [
+    "CELL_DTYPE",
+    "CELL_TYPE_NAME",
+    "INNER_BITS",
+    "LEAF_BITS",
+    "DecodedCells",
+    "decode_cells",
+    "encode_cells",
+    "format_header",
+]
+
+log = logging.getLogger(__name__)
+
+CELL_TYPE_NAME: Final = "Bonxai::Occupancy::CellOcc"
+"""Demangled C++ type name written by GCC/Clang."""
+_ACCEPTED_TYPE_NAMES: Final = frozenset({CELL_TYPE_NAME, "struct " + CELL_TYPE_NAME})
+INNER_BITS: Final = 2
+LEAF_BITS: Final = 3
+CELL_DTYPE: Final = np.dtype([("update_id", "<i4"), ("logodds", "<i4")])
+"""One serialized ``CellOcc``: 8 bytes, ``int32 update_id`` then ``int32 logodds``, LE."""
+
+_PREFIX: Final = b"Bonxai::VoxelGrid<"
+_ROOT_BITS: Final = INNER_BITS + LEAF_BITS  # 5: a root block spans 32 voxels per axis
+_ROOT_ALIGN_MASK: Final = (1 << _ROOT_BITS) - 1
+_INNER_MASK: Final = (1 << INNER_BITS) - 1
+_LEAF_MASK: Final = (1 << LEAF_BITS) - 1
+_INNER_WORDS: Final = 1  # max(1, 2**(3*2) / 64)
+_LEAF_WORDS: Final = 8  # 2**(3*3) / 64
+_ROOT_HEAD_BYTES: Final = 12 + 8 * _INNER_WORDS  # key + inner mask = 20
+_LEAF_HEAD_BYTES: Final = 8 * _LEAF_WORDS  # 64
+_CELL_BYTES: Final = CELL_DTYPE.itemsize  # 8
+_INT32_MIN: Final = -(2**31)
+_INT32_MAX: Final = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class DecodedCells:
+    """The content of a decoded Bonxai ``CellOcc`` grid.
+
+    Attributes:
+        resolution: Voxel edge length in metres, as parsed from the header text (six decimals
+            when written by C++ or by :func:`encode_cells`).
+        inner_bits: Inner-grid bits from the header (always 2 here).
+        leaf_bits: Leaf-grid bits from the header (always 3 here).
+        voxels: (K, 3) int32 global voxel indices, in file order (root by root, ascending
+            inner then leaf index).
+        logodds: (K,) int32 fixed-point log-odds (scale 1e6), aligned with ``voxels``.
+        update_ids: (K,) int32 update ids as stored (we write 0; A9 says ignore on read).
+    """
+
+    resolution: float
+    inner_bits: int
+    leaf_bits: int
+    voxels: NDArray[np.int32]
+    logodds: NDArray[np.int32]
+    update_ids: NDArray[np.int32]
+
+
+def format_header(resolution: float) -> bytes:
+    r"""Build the ASCII header line exactly as C++ ``sprintf("%lf")`` writes it.
+
+    Args:
+        resolution: Voxel edge length in metres; finite and positive, and not rounding to
+            ``0.000000`` at six decimals (such a file could not be read back).
+
+    Returns:
+        e.g. ``b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.100000)\n"``.
+
+    Raises:
+        ValueError: If the resolution is not finite, not positive, or prints as zero.
+    """
+    res = float(resolution)
+    if not math.isfinite(res) or res <= 0.0:
+        raise ValueError(f"resolution must be finite and > 0, got {resolution!r}")
+    text = "%f" % res  # noqa: UP031 - printf %lf semantics are the point
+    if float(text) <= 0.0:
+        raise ValueError(
+            f"resolution {resolution!r} prints as {text} with six decimals (C++ %lf); "
+            "the file could not be read back: use a resolution >= 0.0000005"
+        )
+    return f"Bonxai::VoxelGrid<{CELL_TYPE_NAME},{INNER_BITS},{LEAF_BITS}>({text})\n".encode("ascii")
+
+
+def _as_int32(name: str, values: object, ndim_shape: tuple[int, ...] | None) -> NDArray[np.int32]:
+    """Check an integer array fits int32 and return it as a C-contiguous int32 array."""
+    arr = np.asarray(values)
+    if arr.size == 0:
+        arr = arr.astype(np.int64)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must be an integer array, got dtype {arr.dtype}")
+    if ndim_shape is not None and (
+        arr.ndim != len(ndim_shape)
+        or any(want != -1 and got != want for got, want in zip(arr.shape, ndim_shape, strict=True))
+    ):
+        raise ValueError(f"{name} must have shape {ndim_shape} (-1 = any), got {arr.shape}")
+    if arr.size and arr.dtype != np.int32:
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < _INT32_MIN or hi > _INT32_MAX:
+            raise ValueError(f"{name} must fit int32, got values in [{lo}, {hi}]")
+    return np.ascontiguousarray(arr, dtype=np.int32)
+
+
+def encode_cells(
+    voxels: NDArray[np.int32],
+    logodds: NDArray[np.int32],
+    resolution: float,
+    update_ids: NDArray[np.int32] | None = None,
+) -> bytes:
+    """Serialize cells to the Bonxai ``CellOcc`` format, byte-compatible with C++.
+
+    Args:
+        voxels: (K, 3) integer global voxel indices (values must fit int32); unique.
+        logodds: (K,) integer fixed-point log-odds (scale 1e6) of each voxel.
+        resolution: Voxel edge length in metres (written with six decimals).
+        update_ids: (K,) integer update ids; ``None`` writes 0 for every cell (A9).
+
+    Returns:
+        The serialized grid: header, root count, roots sorted by (x, y, z), leaves in
+        ascending inner index, cells in ascending leaf index.
+
+    Raises:
+        ValueError: On bad shapes or dtypes, values outside int32, duplicate voxels or a bad
+            resolution.
+    """
+    header = format_header(resolution)
+    vox = _as_int32("voxels", voxels, (-1, 3))
+    k = vox.shape[0]
+    lo = _as_int32("logodds", logodds, (k,))
+    ids = (
+        np.zeros(k, dtype=np.int32)
+        if update_ids is None
+        else _as_int32("update_ids", update_ids, (k,))
+    )
+    if k == 0:
+        return header + b"\x00\x00\x00\x00"
+
+    v = vox.astype(np.int64)
+    root = v & ~np.int64(_ROOT_ALIGN_MASK)
+    ii = (v >> LEAF_BITS) & _INNER_MASK
+    inner = ii[:, 0] | (ii[:, 1] << INNER_BITS) | (ii[:, 2] << (2 * INNER_BITS))
+    ll = v & _LEAF_MASK
+    leaf = ll[:, 0] | (ll[:, 1] << LEAF_BITS) | (ll[:, 2] << (2 * LEAF_BITS))
+    order = np.lexsort((leaf, inner, root[:, 2], root[:, 1], root[:, 0]))
+    root, inner, leaf = root[order], inner[order], leaf[order]
+
+    new_root = np.ones(k, dtype=bool)
+    new_root[1:] = np.any(root[1:] != root[:-1], axis=1)
+    new_leaf = new_root.copy()
+    new_leaf[1:] |= inner[1:] != inner[:-1]
+    dup = np.zeros(k, dtype=bool)
+    dup[1:] = ~new_leaf[1:] & (leaf[1:] == leaf[:-1])
+    if dup.any():
+        first = vox[order[int(np.flatnonzero(dup)[0])]]
+        raise ValueError(f"duplicate voxel {tuple(int(c) for c in first)} in voxels")
+
+    root_id = np.cumsum(new_root) - 1  # (K,) root of each sorted cell
+    leaf_id = np.cumsum(new_leaf) - 1  # (K,) leaf group of each sorted cell
+    leaf_first = np.flatnonzero(new_leaf)  # (G,) first sorted cell of each leaf
+    root_first = np.flatnonzero(new_root)  # (R,) first sorted cell of each root
+    n_roots, n_leaves = root_first.size, leaf_first.size
+    root_first_leaf = leaf_id[root_first]  # (R,) first leaf group of each root
+
+    # Byte offsets in the body (after the header); every item is preceded by the root
+    # heads, leaf heads and cells that come before it in sorted order.
+    cell_off = 4 + _ROOT_HEAD_BYTES * (root_id + 1) + _LEAF_HEAD_BYTES * (leaf_id + 1)
+    cell_off += _CELL_BYTES * np.arange(k, dtype=np.int64)
+    leaf_root = root_id[leaf_first]
+    leaf_off = 4 + _ROOT_HEAD_BYTES * (leaf_root + 1)
+    leaf_off += _LEAF_HEAD_BYTES * np.arange(n_leaves, dtype=np.int64) + _CELL_BYTES * leaf_first
+    root_off = 4 + _ROOT_HEAD_BYTES * np.arange(n_roots, dtype=np.int64)
+    root_off += _LEAF_HEAD_BYTES * root_first_leaf + _CELL_BYTES * root_first
+    total = 4 + _ROOT_HEAD_BYTES * n_roots + _LEAF_HEAD_BYTES * n_leaves + _CELL_BYTES * k
+
+    one = np.uint64(1)
+    # Inner masks: one bit per leaf group, OR-ed per root.
+    inner_bits = one << inner[leaf_first].astype(np.uint64)
+    inner_words = np.bitwise_or.reduceat(inner_bits, root_first_leaf)
+    # Leaf masks: (G, 8) words; OR bits of cells sharing (leaf group, word).
+    word_key = leaf_id * _LEAF_WORDS + (leaf >> 6)
+    new_word = np.ones(k, dtype=bool)
+    new_word[1:] = word_key[1:] != word_key[:-1]
+    word_first = np.flatnonzero(new_word)
+    leaf_words = np.zeros(n_leaves * _LEAF_WORDS, dtype="<u8")
+    leaf_words[word_key[word_first]] = np.bitwise_or.reduceat(
+        one << (leaf & 63).astype(np.uint64), word_first
+    )
+
+    body = np.zeros(total, dtype=np.uint8)
+    body[:4] = np.frombuffer(n_roots.to_bytes(4, "little"), dtype=np.uint8)
+    root_head = np.zeros(n_roots, dtype=[("key", "<i4", (3,)), ("inner", "<u8")])
+    root_head["key"] = root[root_first]
+    root_head["inner"] = inner_words
+    _scatter(body, root_off, root_head.view(np.uint8).reshape(n_roots, _ROOT_HEAD_BYTES))
+    _scatter(body, leaf_off, leaf_words.view(np.uint8).reshape(n_leaves, _LEAF_HEAD_BYTES))
+    cells = np.zeros(k, dtype=CELL_DTYPE)
+    cells["update_id"] = ids[order]
+    cells["logodds"] = lo[order]
+    _scatter(body, cell_off, cells.view(np.uint8).reshape(k, _CELL_BYTES))
+    return header + body.tobytes()
+
+
+def _scatter(body: NDArray[np.uint8], offsets: NDArray[np.int64], rows: NDArray[np.uint8]) -> None:
+    """Write each (W,) uint8 row of ``rows`` (N, W) at ``body[offsets[i]:offsets[i] + W]``."""
+    body[offsets[:, None] + np.arange(rows.shape[1], dtype=np.int64)] = rows
+
+
+def _fail(source: str, offset: int, message: str) -> ChunkFormatError:
+    return ChunkFormatError(f"{source}: byte {offset}: {message}")
+
+
+def _parse_header(line: bytes, source: str) -> tuple[float, int, int]:
+    """Parse the header line (without its newline) like C++ ``GetHeaderInfo``, but strictly."""
+    if not line.startswith(_PREFIX):
+        raise _fail(
+            source, 0, f"not a Bonxai grid: header must start with {_PREFIX!r}, got {line[:40]!r}"
+        )
+    try:
+        text = line.decode("ascii")
+    except UnicodeDecodeError as err:
+        raise _fail(source, err.start, "header line is not ASCII") from err
+    start = len(_PREFIX)
+    c1 = text.find(",", start)
+    c2 = text.find(",", c1 + 1) if c1 >= 0 else -1
+    gt = text.find(">", c2 + 1) if c2 >= 0 else -1
+    op = text.find("(", gt + 1) if gt >= 0 else -1
+    cp = text.find(")", op + 1) if op >= 0 else -1
+    if min(c1, c2, gt, op, cp) < 0 or op != gt + 1:
+        raise _fail(
+            source, 0, f"malformed header {text!r}: expected 'Bonxai::VoxelGrid<TYPE,IB,LB>(RES)'"
+        )
+    type_name = text[start:c1]
+    if type_name not in _ACCEPTED_TYPE_NAMES:
+        raise _fail(
+            source,
+            start,
+            f"cell type {type_name!r} is not {CELL_TYPE_NAME!r} (DataT does not match)",
+        )
+    if text[cp + 1 :].strip():
+        raise _fail(source, cp + 1, f"unexpected text after the resolution: {text[cp + 1 :]!r}")
+    bits: list[int] = []
+    for lo, hi, name, want in ((c1 + 1, c2, "inner", INNER_BITS), (c2 + 1, gt, "leaf", LEAF_BITS)):
+        try:
+            value = int(text[lo:hi].strip())
+        except ValueError as err:
+            raise _fail(source, lo, f"{name} bits {text[lo:hi]!r} is not an integer") from err
+        if value != want:
+            raise _fail(source, lo, f"{name} bits {value} unsupported: only {want} is supported")
+        bits.append(value)
+    try:
+        resolution = float(text[op + 1 : cp].strip())
+    except ValueError as err:
+        raise _fail(source, op + 1, f"resolution {text[op + 1 : cp]!r} is not a number") from err
+    if not math.isfinite(resolution) or resolution <= 0.0:
+        raise _fail(source, op + 1, f"resolution {resolution!r} must be finite and > 0")
+    return resolution, bits[0], bits[1]
+
+
+def decode_cells(data: bytes | bytearray | memoryview, *, source: str = "<buffer>") -> DecodedCells:
+    """Parse a Bonxai ``CellOcc`` grid written by C++ Bonxai or by :func:`encode_cells`.
+
+    Args:
+        data: The serialized grid. Trailing bytes after the body are ignored (as C++ does)
+            and logged at debug level.
+        source: Name of the buffer's origin (a file path) used in error messages.
+
+    Returns:
+        The resolution, bit counts and every cell (see :class:`DecodedCells`).
+
+    Raises:
+        ChunkFormatError: With ``source`` and the byte offset, on a missing newline, wrong
+            prefix or type name, bits other than 2/3, a non-finite or non-positive
+            resolution, a truncated body, a root count the remaining bytes cannot hold,
+            a misaligned or repeated root key.
+    """
+    buf = bytes(data) if isinstance(data, memoryview) else data
+    nl = buf.find(b"\n")
+    if nl < 0:
+        raise _fail(source, len(buf), "header line has no terminating newline")
+    resolution, inner_bits, leaf_bits = _parse_header(bytes(buf[:nl]), source)
+    size = len(buf)
+    pos = nl + 1
+
+    def need(n: int, what: str) -> None:
+        if pos + n > size:
+            raise _fail(
+                source,
+                pos,
+                f"truncated: {what} needs {n} bytes but only {size - pos} remain "
+                f"(file is {size} bytes)",
+            )
+
+    need(4, "root count")
+    n_roots = int(np.frombuffer(buf, dtype="<u4", count=1, offset=pos)[0])
+    pos += 4
+    if n_roots * _ROOT_HEAD_BYTES > size - pos:
+        raise _fail(
+            source,
+            pos - 4,
+            f"root count {n_roots} needs at least {n_roots * _ROOT_HEAD_BYTES} bytes but only "
+            f"{size - pos} remain",
+        )
+
+    seen: set[tuple[int, int, int]] = set()
+    leaf_origins: list[tuple[int, int, int]] = []
+    leaf_indices: list[NDArray[np.intp]] = []
+    cell_blocks: list[NDArray[np.void]] = []
+    for r in range(n_roots):
+        need(_ROOT_HEAD_BYTES, f"root {r} key and inner mask")
+        key_arr = np.frombuffer(buf, dtype="<i4", count=3, offset=pos)
+        key = (int(key_arr[0]), int(key_arr[1]), int(key_arr[2]))
+        if any(c & _ROOT_ALIGN_MASK for c in key):
+            raise _fail(source, pos, f"root {r} key {key} is not a multiple of 32")
+        if key in seen:
+            raise _fail(source, pos, f"root {r} key {key} appears twice")
+        seen.add(key)
+        inner_mask = np.frombuffer(buf, dtype=np.uint8, count=8 * _INNER_WORDS, offset=pos + 12)
+        inner_set = np.flatnonzero(np.unpackbits(inner_mask, bitorder="little"))
+        pos += _ROOT_HEAD_BYTES
+        for slot in inner_set.tolist():
+            need(_LEAF_HEAD_BYTES, f"leaf mask of root {key} inner slot {slot}")
+            leaf_mask = np.frombuffer(buf, dtype=np.uint8, count=_LEAF_HEAD_BYTES, offset=pos)
+            leaf_set = np.flatnonzero(np.unpackbits(leaf_mask, bitorder="little"))
+            pos += _LEAF_HEAD_BYTES
+            n_cells = int(leaf_set.size)
+            need(_CELL_BYTES * n_cells, f"{n_cells} cells of root {key} inner slot {slot}")
+            cell_blocks.append(np.frombuffer(buf, dtype=CELL_DTYPE, count=n_cells, offset=pos))
+            pos += _CELL_BYTES * n_cells
+            leaf_origins.append(
+                (
+                    key[0] + ((slot & _INNER_MASK) << LEAF_BITS),
+                    key[1] + (((slot >> INNER_BITS) & _INNER_MASK) << LEAF_BITS),
+                    key[2] + (((slot >> (2 * INNER_BITS)) & _INNER_MASK) << LEAF_BITS),
+                )
+            )
+            leaf_indices.append(leaf_set)
+    if pos < size:
+        log.debug("%s: ignoring %d trailing bytes after the grid body", source, size - pos)
+
+    if cell_blocks:
+        idx = np.concatenate(leaf_indices).astype(np.int64)
+        counts = np.array([a.size for a in leaf_indices], dtype=np.int64)
+        origins = np.repeat(np.array(leaf_origins, dtype=np.int64), counts, axis=0)
+        local = np.stack(
+            (idx & _LEAF_MASK, (idx >> LEAF_BITS) & _LEAF_MASK, idx >> (2 * LEAF_BITS)), axis=1
+        )
+        voxels = (origins + local).astype(np.int32)
+        cells = np.concatenate(cell_blocks)
+        logodds = cells["logodds"].astype(np.int32)
+        update_ids = cells["update_id"].astype(np.int32)
+    else:
+        voxels = np.zeros((0, 3), dtype=np.int32)
+        logodds = np.zeros(0, dtype=np.int32)
+        update_ids = np.zeros(0, dtype=np.int32)
+    return DecodedCells(
+        resolution=resolution,
+        inner_bits=inner_bits,
+        leaf_bits=leaf_bits,
+        voxels=voxels,
+        logodds=logodds,
+        update_ids=update_ids,
+    )

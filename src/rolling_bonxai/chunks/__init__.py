@@ -1,1 +1,60 @@
-"""chunks subpackage."""
+"""The rolling logic, pure: positions and stamps in, decisions out.
+
+* :mod:`~rolling_bonxai.chunks.coordinates`: which chunk owns which voxel (SPEC A6).
+* :mod:`~rolling_bonxai.chunks.transitions`: when the reference chunk moves (A7).
+* :mod:`~rolling_bonxai.chunks.policies`: which chunks to keep in memory (A8).
+* :mod:`~rolling_bonxai.chunks.timestamp`: what a chunk's ``.timestamp`` file holds.
+"""
+
+from __future__ import annotations
+
+from rolling_bonxai.chunks.coordinates import (
+    ChunkCoordinateSystem,
+    NeighbourType,
+    all_neighbours,
+    as_chunk_key,
+    chebyshev_distance,
+    corner_neighbours,
+    edge_neighbours,
+    face_neighbours,
+    neighbour_type,
+    neighbours_within,
+)
+from rolling_bonxai.chunks.policies import (
+    POLICIES,
+    LoadingPolicy,
+    NeighborhoodPolicy,
+    PlanarNeighborhoodPolicy,
+    PolicyContext,
+    TemporalNeighborhoodPolicy,
+    make_policy,
+    wanted_chunks,
+)
+from rolling_bonxai.chunks.timestamp import ChunkTimestamp
+from rolling_bonxai.chunks.transitions import TransitionManager, TransitionState
+from rolling_bonxai.types import ChunkKey
+
+__all__ = [
+    "POLICIES",
+    "ChunkCoordinateSystem",
+    "ChunkKey",
+    "ChunkTimestamp",
+    "LoadingPolicy",
+    "NeighborhoodPolicy",
+    "NeighbourType",
+    "PlanarNeighborhoodPolicy",
+    "PolicyContext",
+    "TemporalNeighborhoodPolicy",
+    "TransitionManager",
+    "TransitionState",
+    "all_neighbours",
+    "as_chunk_key",
+    "chebyshev_distance",
+    "corner_neighbours",
+    "edge_neighbours",
+    "face_neighbours",
+    "make_policy",
+    "neighbour_type",
+    "neighbours_within",
+    "wanted_chunks",
+]

@@ -150,7 +150,7 @@ def test_encode_rejects_bad_input() -> None:
     with pytest.raises(ValueError, match="int32"):
         encode_cells(np.array([[2**31, 0, 0]], np.int64), np.zeros(1, np.int32), 0.1)
     with pytest.raises(ValueError, match="integer"):
-        encode_cells(EX_VOXELS.astype(np.float64), EX_LOGODDS, 0.1)  # type: ignore[arg-type]
+        encode_cells(EX_VOXELS.astype(np.float64), EX_LOGODDS, 0.1)
 
 
 def test_header_accepts_cpp_variants() -> None:
@@ -215,8 +215,8 @@ def test_round_trip(cells: dict[tuple[int, int, int], tuple[int, int]], res: flo
 
 def test_round_trip_dense_block() -> None:
     rng = np.random.default_rng(7)
-    grid = np.stack(np.meshgrid(*[np.arange(-40, 40)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    grid = grid[rng.random(len(grid)) < 0.3].astype(np.int32)
+    full = np.stack(np.meshgrid(*[np.arange(-40, 40)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    grid = full[rng.random(len(full)) < 0.3].astype(np.int32)
     logodds = rng.integers(-(2**31), 2**31, len(grid)).astype(np.int32)
     d = decode_cells(encode_cells(grid, logodds, 0.1))
     order_in = np.lexsort(grid.T[::-1])

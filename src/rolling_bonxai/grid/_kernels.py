@@ -1,0 +1,724 @@
+"""Every numba kernel of the grid package.
+
+Data layout (one ``VoxelGrid``):
+
+* ``block_coords``  int32  (B, 3)   block coordinate = voxel >> 3 per axis
+* ``logodds``       int32  (B, 512) fixed-point log-odds of each cell of the 8^3 block
+* ``mask``          uint64 (B, 8)   bit i set <=> cell i exists (was observed)
+* ``touched``       uint64 (B, 8)   bit i set <=> cell i was updated in scan ``touched_scan[b]``
+* ``touched_scan``  int64  (B,)     scan id for which ``touched[b]`` is valid (lazy reset)
+* ``table``         int32  (T, 4)   open-addressing hash table (linear probing): block coordinate
+                                    and block index per slot (index -1 = empty slot); keys are
+                                    stored inline so a probe touches one cache line. T is a
+                                    power of two, load <= 1/2
+* ``meta``          int64  (2,)     [number of blocks in use, number of existing cells]
+
+Cell index inside a block: ``(x & 7) | (y & 7) << 3 | (z & 7) << 6`` (Bonxai's leaf index).
+Blocks ``0 .. meta[0]-1`` are in use; removing one moves the last block into its place.
+
+Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
+Capacity is never grown inside a kernel: long kernels check before each step that the
+worst case fits, and otherwise return early with their progress so the caller can grow
+the arrays and call again (the result is identical to an uninterrupted run).
+"""
+
+from __future__ import annotations
+
+from typing import Any, TypeAlias
+
+import numpy as np
+from numba import njit
+
+Int: TypeAlias = int | np.integer[Any]
+"""Integer scalars: kernels are called with Python ints and numpy integers alike."""
+
+LEAF_CELLS = 512
+MASK_WORDS = 8
+EMPTY_SLOT = -1
+
+# Indices into the ``meta`` array.
+META_BLOCKS = 0
+META_CELLS = 1
+
+# Indices into the ``counters`` array of ``insert_scan``.
+COUNT_DROPPED = 0
+COUNT_CHANGED = 1
+COUNT_RAY_VOXELS = 2
+N_COUNTERS = 3
+
+# ``ray_todo`` states.
+RAY_SKIP = 0
+RAY_CAST = 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_hash(bx: Int, by: Int, bz: Int, table_mask: Int) -> Int:
+    h = (
+        np.int64(bx) * np.int64(73856093)
+        ^ np.int64(by) * np.int64(19349669)
+        ^ np.int64(bz) * np.int64(83492791)
+    )
+    h = h * np.int64(-7046029254386353131)
+    h = h ^ (h >> np.int64(29))
+    return h & table_mask
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _find_slot(table: np.ndarray, block_coords: np.ndarray, bx: Int, by: Int, bz: Int) -> Int:
+    """Slot holding block (bx, by, bz), or the empty slot where it would go."""
+    table_mask = table.shape[0] - 1
+    slot = _block_hash(bx, by, bz, table_mask)
+    while True:
+        if table[slot, 3] < 0:
+            return slot
+        if table[slot, 0] == bx and table[slot, 1] == by and table[slot, 2] == bz:
+            return slot
+        slot = (slot + 1) & table_mask
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _find_block(table: np.ndarray, block_coords: np.ndarray, bx: Int, by: Int, bz: Int) -> Int:
+    return table[_find_slot(table, block_coords, bx, by, bz), 3]
+
+
+@njit(cache=True, nogil=True)
+def _create_block(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    slot: Int,
+    bx: Int,
+    by: Int,
+    bz: Int,
+) -> Int:
+    """Allocate an empty block in ``slot`` (the caller checked capacity)."""
+    b = meta[META_BLOCKS]
+    meta[META_BLOCKS] = b + 1
+    table[slot, 0] = bx
+    table[slot, 1] = by
+    table[slot, 2] = bz
+    table[slot, 3] = b
+    block_coords[b, 0] = bx
+    block_coords[b, 1] = by
+    block_coords[b, 2] = bz
+    for w in range(MASK_WORDS):
+        mask[b, w] = 0
+        touched[b, w] = 0
+    for i in range(LEAF_CELLS):
+        logodds[b, i] = 0
+    touched_scan[b] = 0
+    return b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _get_or_create_block(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    bx: Int,
+    by: Int,
+    bz: Int,
+) -> Int:
+    slot = _find_slot(table, block_coords, bx, by, bz)
+    b = table[slot, 3]
+    if b >= 0:
+        return b
+    return _create_block(
+        table, block_coords, logodds, mask, touched, touched_scan, meta, slot, bx, by, bz
+    )
+
+
+@njit(cache=True, nogil=True)
+def rebuild_table(table: np.ndarray, block_coords: np.ndarray, n_blocks: Int) -> None:
+    """Fill an all-empty ``table`` with blocks ``0 .. n_blocks-1``."""
+    for b in range(n_blocks):
+        slot = _find_slot(
+            table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
+        )
+        table[slot, 0] = block_coords[b, 0]
+        table[slot, 1] = block_coords[b, 1]
+        table[slot, 2] = block_coords[b, 2]
+        table[slot, 3] = b
+
+
+@njit(cache=True, nogil=True)
+def _table_remove_slot(table: np.ndarray, block_coords: np.ndarray, slot: Int) -> None:
+    """Delete ``slot`` with backward-shift deletion (no tombstones)."""
+    table_mask = table.shape[0] - 1
+    hole = slot
+    j = slot
+    while True:
+        j = (j + 1) & table_mask
+        if table[j, 3] < 0:
+            break
+        home = _block_hash(table[j, 0], table[j, 1], table[j, 2], table_mask)
+        # The entry at j may move into the hole only if its home is not in (hole, j].
+        stays = (hole < home <= j) if hole <= j else (home > hole or home <= j)
+        if not stays:
+            table[hole, :] = table[j, :]
+            hole = j
+    table[hole, 3] = EMPTY_SLOT
+
+
+@njit(cache=True, nogil=True)
+def _remove_block(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    b: Int,
+) -> None:
+    """Remove block ``b``; the last block takes its index."""
+    slot = _find_slot(
+        table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
+    )
+    _table_remove_slot(table, block_coords, slot)
+    last = meta[META_BLOCKS] - 1
+    if b != last:
+        last_slot = _find_slot(
+            table, block_coords, block_coords[last, 0], block_coords[last, 1], block_coords[last, 2]
+        )
+        table[last_slot, 3] = b
+        block_coords[b, :] = block_coords[last, :]
+        logodds[b, :] = logodds[last, :]
+        mask[b, :] = mask[last, :]
+        touched[b, :] = touched[last, :]
+        touched_scan[b] = touched_scan[last]
+    meta[META_BLOCKS] = last
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell_index(x: Int, y: Int, z: Int) -> Int:
+    return (x & 7) | ((y & 7) << 3) | ((z & 7) << 6)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _chunk_active(
+    c0: Int, c1: Int, c2: Int, active: np.ndarray, lut_lo: np.ndarray
+) -> tuple[bool, int, int, int]:
+    i0 = c0 - lut_lo[0]
+    i1 = c1 - lut_lo[1]
+    i2 = c2 - lut_lo[2]
+    if (
+        i0 < 0
+        or i1 < 0
+        or i2 < 0
+        or i0 >= active.shape[0]
+        or i1 >= active.shape[1]
+        or i2 >= active.shape[2]
+    ):
+        return False, 0, 0, 0
+    return active[i0, i1, i2] != 0, i0, i1, i2
+
+
+_DEBRUIJN64 = np.array(
+    [
+        0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4,
+        62, 55, 59, 36, 53, 51, 43, 22, 45, 39, 33, 30, 24, 18, 12, 5,
+        63, 47, 56, 27, 60, 41, 37, 16, 54, 35, 52, 21, 44, 32, 23, 11,
+        46, 26, 40, 15, 34, 20, 31, 10, 25, 14, 19, 9, 13, 8, 7, 6,
+    ],
+    dtype=np.int64,
+)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lowest_bit_index(word: np.uint64) -> Int:
+    low = word & (~word + np.uint64(1))
+    return _DEBRUIJN64[(low * np.uint64(0x03F79D71B4CB0A89)) >> np.uint64(58)]
+
+
+@njit(cache=True, nogil=True)
+def _begin_block_scan(
+    b: Int,
+    scan_id: Int,
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    touched_scan: np.ndarray,
+    scan_blocks: np.ndarray,
+    progress: np.ndarray,
+) -> None:
+    """Reset block ``b``'s per-scan masks; call when ``touched_scan[b] != scan_id``."""
+    for w in range(MASK_WORDS):
+        touched[b, w] = 0
+        endpoint_mask[b, w] = 0
+    touched_scan[b] = scan_id
+    scan_blocks[progress[2]] = b
+    progress[2] += 1
+
+
+@njit(cache=True, nogil=True)
+def insert_scan(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    endpoint_mask: np.ndarray,
+    scan_blocks: np.ndarray,
+    endpoints: np.ndarray,
+    n_hits: Int,
+    origin: np.ndarray,
+    ray_todo: np.ndarray,
+    scan_id: Int,
+    hit_logodds: Int,
+    miss_logodds: Int,
+    clamp_min: Int,
+    clamp_max: Int,
+    chunk_n: Int,
+    chunk_offset: Int,
+    active: np.ndarray,
+    lut_lo: np.ndarray,
+    dirty: np.ndarray,
+    progress: np.ndarray,
+    counters: np.ndarray,
+) -> bool:
+    """Apply one scan: hit endpoints, then miss endpoints, then free space along every ray.
+
+    Phase 0 updates endpoint cells at once. Phase 1 walks the rays and only marks the cells
+    they pass in the per-scan ``touched`` mask (a cell already marked, e.g. an endpoint, is
+    left alone: one update per cell per scan, hits win). Phase 2 applies the miss update to
+    every marked non-endpoint cell block by block, which keeps the ray walk in cache.
+
+    Args:
+        endpoint_mask: (B, 8) uint64 per-scan mask of endpoint cells (scratch).
+        scan_blocks: (B,) int32 blocks touched by this scan, ``progress[2]`` of them (scratch).
+        endpoints: (E, 3) int32 endpoint voxels; rows ``0 .. n_hits-1`` are hits, the rest
+            are max-range misses.
+        origin: (3,) int32 sensor voxel.
+        ray_todo: (E,) uint8 scratch, written in phase 0 and read in phase 1.
+        scan_id: id of this scan, larger than any earlier one of this grid.
+        chunk_n: voxels per chunk edge, or 0 to disable the chunk filter.
+        chunk_offset: floor(chunk_n / 2); chunk c owns voxels [c*n - offset, (c+1)*n - offset).
+        active: (X, Y, Z) uint8 lookup table of active chunks starting at chunk ``lut_lo``.
+        dirty: same shape as ``active``; set to 1 for every chunk an update touched.
+        progress: (3,) int64 [phase, index, len(scan_blocks)]; in: where to resume, out:
+            where it stopped.
+        counters: (N_COUNTERS,) int64 accumulated statistics.
+
+    Returns:
+        True when the scan is fully applied, False when capacity ran short (grow, call again).
+    """
+    n_end = endpoints.shape[0]
+    cap_blocks = block_coords.shape[0]
+    cap_table = table.shape[0]
+    use_filter = chunk_n > 0
+    ox = np.int64(origin[0])
+    oy = np.int64(origin[1])
+    oz = np.int64(origin[2])
+
+    # Cached chunk of the last visited voxel (chunk filter only).
+    clo0 = clo1 = clo2 = np.int64(1)
+    chi0 = chi1 = chi2 = np.int64(0)
+    c_active = False
+    d0 = d1 = d2 = 0
+    changed = np.int64(0)
+    dropped = np.int64(0)
+    ray_voxels = np.int64(0)
+
+    if progress[0] == 0:
+        for i in range(progress[1], n_end):
+            if (meta[META_BLOCKS] + 1) > cap_blocks or 2 * (meta[META_BLOCKS] + 1) > cap_table:
+                progress[1] = i
+                counters[COUNT_DROPPED] += dropped
+                counters[COUNT_CHANGED] += changed
+                return False
+            x = np.int64(endpoints[i, 0])
+            y = np.int64(endpoints[i, 1])
+            z = np.int64(endpoints[i, 2])
+            if use_filter:
+                if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
+                    c0 = (x + chunk_offset) // chunk_n
+                    c1 = (y + chunk_offset) // chunk_n
+                    c2 = (z + chunk_offset) // chunk_n
+                    clo0 = c0 * chunk_n - chunk_offset
+                    clo1 = c1 * chunk_n - chunk_offset
+                    clo2 = c2 * chunk_n - chunk_offset
+                    chi0 = clo0 + chunk_n
+                    chi1 = clo1 + chunk_n
+                    chi2 = clo2 + chunk_n
+                    c_active, d0, d1, d2 = _chunk_active(c0, c1, c2, active, lut_lo)
+                if not c_active:
+                    dropped += 1
+                    ray_todo[i] = RAY_CAST
+                    continue
+            b = _get_or_create_block(
+                table, block_coords, logodds, mask, touched, touched_scan, meta,
+                x >> 3, y >> 3, z >> 3,
+            )  # fmt: skip
+            if touched_scan[b] != scan_id:
+                _begin_block_scan(
+                    b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
+                )
+            ci = _cell_index(x, y, z)
+            word = ci >> 6
+            bit = np.uint64(1) << np.uint64(ci & 63)
+            if touched[b, word] & bit:
+                ray_todo[i] = RAY_SKIP  # same endpoint voxel seen before: same ray
+                continue
+            touched[b, word] |= bit
+            endpoint_mask[b, word] |= bit
+            ray_todo[i] = RAY_CAST
+            old = logodds[b, ci]
+            created = not (mask[b, word] & bit)
+            if created:
+                mask[b, word] |= bit
+                meta[META_CELLS] += 1
+                old = 0
+            if i < n_hits:
+                new = min(old + hit_logodds, clamp_max)
+            else:
+                new = max(old + miss_logodds, clamp_min)
+            logodds[b, ci] = new
+            if created or new != old:
+                changed += 1
+                if use_filter:
+                    dirty[d0, d1, d2] = 1
+        progress[0] = 1
+        progress[1] = 0
+        clo0 = clo1 = clo2 = np.int64(1)
+        chi0 = chi1 = chi2 = np.int64(0)
+
+    if progress[0] == 1:
+        for i in range(progress[1], n_end):
+            if ray_todo[i] == RAY_SKIP:
+                continue
+            ex = np.int64(endpoints[i, 0])
+            ey = np.int64(endpoints[i, 1])
+            ez = np.int64(endpoints[i, 2])
+            dx = ex - ox
+            dy = ey - oy
+            dz = ez - oz
+            sx = np.int64(1) if dx >= 0 else np.int64(-1)
+            sy = np.int64(1) if dy >= 0 else np.int64(-1)
+            sz = np.int64(1) if dz >= 0 else np.int64(-1)
+            dx = abs(dx)
+            dy = abs(dy)
+            dz = abs(dz)
+            n_steps = max(dx, max(dy, dz))
+            if n_steps == 0:
+                continue
+            if (meta[META_BLOCKS] + n_steps + 1) > cap_blocks or 2 * (
+                meta[META_BLOCKS] + n_steps + 1
+            ) > cap_table:
+                progress[1] = i
+                counters[COUNT_DROPPED] += dropped
+                counters[COUNT_CHANGED] += changed
+                counters[COUNT_RAY_VOXELS] += ray_voxels
+                return False
+            x = ox
+            y = oy
+            z = oz
+            ex_err = np.int64(0)
+            ey_err = np.int64(0)
+            ez_err = np.int64(0)
+            cbx = np.int64(-(2**40))
+            cby = cbz = np.int64(0)
+            b = -1
+            for step in range(n_steps):
+                if step > 0:
+                    ex_err += dx
+                    ey_err += dy
+                    ez_err += dz
+                    if 2 * ex_err >= n_steps:
+                        x += sx
+                        ex_err -= n_steps
+                    if 2 * ey_err >= n_steps:
+                        y += sy
+                        ey_err -= n_steps
+                    if 2 * ez_err >= n_steps:
+                        z += sz
+                        ez_err -= n_steps
+                if use_filter:
+                    if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
+                        c0 = (x + chunk_offset) // chunk_n
+                        c1 = (y + chunk_offset) // chunk_n
+                        c2 = (z + chunk_offset) // chunk_n
+                        clo0 = c0 * chunk_n - chunk_offset
+                        clo1 = c1 * chunk_n - chunk_offset
+                        clo2 = c2 * chunk_n - chunk_offset
+                        chi0 = clo0 + chunk_n
+                        chi1 = clo1 + chunk_n
+                        chi2 = clo2 + chunk_n
+                        c_active, d0, d1, d2 = _chunk_active(c0, c1, c2, active, lut_lo)
+                    if not c_active:
+                        continue
+                bx = x >> 3
+                by = y >> 3
+                bz = z >> 3
+                if bx != cbx or by != cby or bz != cbz:
+                    b = _get_or_create_block(
+                        table, block_coords, logodds, mask, touched, touched_scan, meta,
+                        bx, by, bz,
+                    )  # fmt: skip
+                    cbx = bx
+                    cby = by
+                    cbz = bz
+                    if touched_scan[b] != scan_id:
+                        _begin_block_scan(
+                            b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
+                        )
+                ray_voxels += 1
+                ci = _cell_index(x, y, z)
+                word = ci >> 6
+                bit = np.uint64(1) << np.uint64(ci & 63)
+                tw = touched[b, word]
+                if not (tw & bit):
+                    touched[b, word] = tw | bit
+                    if use_filter:
+                        dirty[d0, d1, d2] = 1
+        progress[0] = 2
+        progress[1] = 0
+
+    # Phase 2: one miss update for every ray-marked cell, block by block.
+    for j in range(progress[2]):
+        b = scan_blocks[j]
+        for w in range(MASK_WORDS):
+            bits = touched[b, w] & ~endpoint_mask[b, w]
+            if bits == 0:
+                continue
+            new_cells = bits & ~mask[b, w]
+            mask[b, w] |= bits
+            while bits:
+                k = _lowest_bit_index(bits)
+                bits &= bits - np.uint64(1)
+                ci = w * 64 + k
+                bit = np.uint64(1) << np.uint64(k)
+                old = 0 if (new_cells & bit) else logodds[b, ci]
+                new = max(old + miss_logodds, clamp_min)
+                logodds[b, ci] = new
+                if new != old or (new_cells & bit):
+                    changed += 1
+            while new_cells:
+                new_cells &= new_cells - np.uint64(1)
+                meta[META_CELLS] += 1
+    progress[0] = 3
+    progress[2] = 0
+    counters[COUNT_DROPPED] += dropped
+    counters[COUNT_CHANGED] += changed
+    counters[COUNT_RAY_VOXELS] += ray_voxels
+    return True
+
+
+@njit(cache=True, nogil=True)
+def lookup_cells(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    voxels: np.ndarray,
+    out_logodds: np.ndarray,
+    out_exists: np.ndarray,
+) -> None:
+    """Log-odds of each voxel (0 where the cell does not exist) and whether it exists."""
+    for i in range(voxels.shape[0]):
+        x = np.int64(voxels[i, 0])
+        y = np.int64(voxels[i, 1])
+        z = np.int64(voxels[i, 2])
+        b = _find_block(table, block_coords, x >> 3, y >> 3, z >> 3)
+        out_logodds[i] = 0
+        out_exists[i] = False
+        if b < 0:
+            continue
+        ci = _cell_index(x, y, z)
+        if mask[b, ci >> 6] & (np.uint64(1) << np.uint64(ci & 63)):
+            out_logodds[i] = logodds[b, ci]
+            out_exists[i] = True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _in_box(x: Int, y: Int, z: Int, lo: np.ndarray, hi: np.ndarray) -> bool:
+    return lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= z < hi[2]
+
+
+@njit(cache=True, nogil=True)
+def gather_cells(
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    n_blocks: Int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lo_logodds: Int,
+    hi_logodds: Int,
+    out_voxels: np.ndarray,
+    out_logodds: np.ndarray,
+) -> Int:
+    """Write every existing cell with voxel in [lo, hi) and lo_logodds <= value <= hi_logodds.
+
+    ``out_voxels``/``out_logodds`` may have zero rows to only count. Returns the count.
+    """
+    count = 0
+    capacity = out_voxels.shape[0]
+    for b in range(n_blocks):
+        bx = np.int64(block_coords[b, 0]) << 3
+        by = np.int64(block_coords[b, 1]) << 3
+        bz = np.int64(block_coords[b, 2]) << 3
+        if bx + 8 <= lo[0] or bx >= hi[0] or by + 8 <= lo[1] or by >= hi[1]:
+            continue
+        if bz + 8 <= lo[2] or bz >= hi[2]:
+            continue
+        for w in range(MASK_WORDS):
+            word = mask[b, w]
+            if word == 0:
+                continue
+            for k in range(64):
+                if not ((word >> np.uint64(k)) & np.uint64(1)):
+                    continue
+                ci = w * 64 + k
+                x = bx + (ci & 7)
+                y = by + ((ci >> 3) & 7)
+                z = bz + (ci >> 6)
+                if not _in_box(x, y, z, lo, hi):
+                    continue
+                value = logodds[b, ci]
+                if value < lo_logodds or value > hi_logodds:
+                    continue
+                if count < capacity:
+                    out_voxels[count, 0] = x
+                    out_voxels[count, 1] = y
+                    out_voxels[count, 2] = z
+                    out_logodds[count] = value
+                count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def clear_box(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> Int:
+    """Delete every cell with voxel in [lo, hi); drop blocks left empty. Returns cells removed."""
+    n_blocks = meta[META_BLOCKS]
+    empty = np.zeros(n_blocks, dtype=np.int64)
+    n_empty = 0
+    removed = 0
+    for b in range(n_blocks):
+        bx = np.int64(block_coords[b, 0]) << 3
+        by = np.int64(block_coords[b, 1]) << 3
+        bz = np.int64(block_coords[b, 2]) << 3
+        if bx + 8 <= lo[0] or bx >= hi[0] or by + 8 <= lo[1] or by >= hi[1]:
+            continue
+        if bz + 8 <= lo[2] or bz >= hi[2]:
+            continue
+        any_left = False
+        for ci in range(LEAF_CELLS):
+            w = ci >> 6
+            bit = np.uint64(1) << np.uint64(ci & 63)
+            if not (mask[b, w] & bit):
+                continue
+            x = bx + (ci & 7)
+            y = by + ((ci >> 3) & 7)
+            z = bz + (ci >> 6)
+            if _in_box(x, y, z, lo, hi):
+                mask[b, w] &= ~bit
+                removed += 1
+            else:
+                any_left = True
+        if not any_left:
+            empty[n_empty] = b
+            n_empty += 1
+    meta[META_CELLS] -= removed
+    # Descending order: the block moved into a hole is never one still to be removed.
+    for k in range(n_empty - 1, -1, -1):
+        _remove_block(table, block_coords, logodds, mask, touched, touched_scan, meta, empty[k])
+    return removed
+
+
+@njit(cache=True, nogil=True)
+def set_cells(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    voxels: np.ndarray,
+    values: np.ndarray,
+    progress: np.ndarray,
+) -> bool:
+    """Create or overwrite cells (e.g. a chunk read from disk). Resumable like ``insert_scan``."""
+    cap_blocks = block_coords.shape[0]
+    cap_table = table.shape[0]
+    for i in range(progress[0], voxels.shape[0]):
+        if (meta[META_BLOCKS] + 1) > cap_blocks or 2 * (meta[META_BLOCKS] + 1) > cap_table:
+            progress[0] = i
+            return False
+        x = np.int64(voxels[i, 0])
+        y = np.int64(voxels[i, 1])
+        z = np.int64(voxels[i, 2])
+        b = _get_or_create_block(
+            table, block_coords, logodds, mask, touched, touched_scan, meta, x >> 3, y >> 3, z >> 3
+        )
+        ci = _cell_index(x, y, z)
+        w = ci >> 6
+        bit = np.uint64(1) << np.uint64(ci & 63)
+        if not (mask[b, w] & bit):
+            mask[b, w] |= bit
+            meta[META_CELLS] += 1
+        logodds[b, ci] = values[i]
+    progress[0] = voxels.shape[0]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
+    """Write the voxels of the integer walk from ``a`` to ``b`` (``a`` included, ``b`` not).
+
+    ``out`` needs ``max(|b - a|)`` rows. Returns the number of voxels written.
+    """
+    dx = np.int64(b[0]) - a[0]
+    dy = np.int64(b[1]) - a[1]
+    dz = np.int64(b[2]) - a[2]
+    sx = 1 if dx >= 0 else -1
+    sy = 1 if dy >= 0 else -1
+    sz = 1 if dz >= 0 else -1
+    dx = abs(dx)
+    dy = abs(dy)
+    dz = abs(dz)
+    n_steps = max(dx, max(dy, dz))
+    x = np.int64(a[0])
+    y = np.int64(a[1])
+    z = np.int64(a[2])
+    ex = np.int64(0)
+    ey = np.int64(0)
+    ez = np.int64(0)
+    for step in range(n_steps):
+        if step > 0:
+            ex += dx
+            ey += dy
+            ez += dz
+            if 2 * ex >= n_steps:
+                x += sx
+                ex -= n_steps
+            if 2 * ey >= n_steps:
+                y += sy
+                ey -= n_steps
+            if 2 * ez >= n_steps:
+                z += sz
+                ez -= n_steps
+        out[step, 0] = x
+        out[step, 1] = y
+        out[step, 2] = z
+    return n_steps

@@ -1,0 +1,210 @@
+"""Turning a point cloud into one occupancy update (SPEC A4, A5).
+
+``scan_endpoints`` validates a cloud and computes its endpoint voxels (hits first, then
+max-range misses); ``apply_scan`` runs the update kernel on a ``VoxelGrid``, optionally
+restricted to the active chunks of a chunk partition (the rolling map's case).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid.logodds import OccupancyOptions
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
+
+__all__ = [
+    "ChunkFilter",
+    "ScanEndpoints",
+    "ScanResult",
+    "apply_scan",
+    "as_points",
+    "scan_endpoints",
+    "voxels_from_points",
+]
+
+_INT32_LIMIT = 2.0**31
+
+
+@dataclass(frozen=True, slots=True)
+class ScanEndpoints:
+    """Endpoint voxels of one cloud.
+
+    Attributes:
+        endpoints: (E, 3) int32 voxels; rows ``0 .. n_hits-1`` are hits, the rest misses.
+        n_hits: number of hit endpoints.
+        origin: (3,) int32 sensor voxel.
+        n_nonfinite: points dropped because a coordinate was NaN or infinite.
+    """
+
+    endpoints: NDArray[np.int32]
+    n_hits: int
+    origin: NDArray[np.int32]
+    n_nonfinite: int
+
+    @property
+    def n_misses(self) -> int:
+        """Number of max-range miss endpoints."""
+        return int(self.endpoints.shape[0]) - self.n_hits
+
+
+@dataclass(slots=True)
+class ChunkFilter:
+    """Restricts an update to the active chunks of a partition into n^3-voxel chunks.
+
+    Chunk c (per axis) owns voxels [c*n - offset, (c+1)*n - offset). ``active`` is a dense
+    lookup table of chunks starting at chunk ``lut_lo``; ``dirty`` receives a 1 for every
+    chunk whose cells changed.
+    """
+
+    voxels_per_chunk: int
+    offset: int
+    lut_lo: NDArray[np.int64]
+    active: NDArray[np.uint8]
+    dirty: NDArray[np.uint8] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.dirty = np.zeros_like(self.active)
+
+    def dirty_chunks(self) -> list[tuple[int, int, int]]:
+        """Chunk keys whose cells changed."""
+        return [
+            (int(i + self.lut_lo[0]), int(j + self.lut_lo[1]), int(m + self.lut_lo[2]))
+            for i, j, m in np.argwhere(self.dirty)
+        ]
+
+
+@dataclass(frozen=True, slots=True)
+class ScanResult:
+    """What one update did.
+
+    Attributes:
+        dropped_points: endpoints that fell in inactive chunks (their rays still counted).
+        changed_cells: cell updates that created a cell or changed its value.
+        ray_voxels: voxels visited along rays inside active space.
+    """
+
+    dropped_points: int
+    changed_cells: int
+    ray_voxels: int
+
+
+def as_points(points: ArrayLike, name: str = "points") -> NDArray[np.float64]:
+    """Check and convert an (N, 3) floating array to C-contiguous float64."""
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
+    if array.dtype.kind != "f":
+        raise ValueError(f"{name} must be a floating-point array, got dtype {array.dtype}")
+    return np.ascontiguousarray(array, dtype=np.float64)
+
+
+def voxels_from_points(points: NDArray[np.float64], inv_resolution: float) -> NDArray[np.int32]:
+    """floor(p * (1/resolution)) per axis, in float64 (reproduces the C++ indices, A5).
+
+    Raises:
+        ValueError: if a point is not finite or its index does not fit in int32.
+    """
+    scaled = np.floor(points * inv_resolution)
+    if scaled.size and not (np.all(scaled >= -_INT32_LIMIT) and np.all(scaled < _INT32_LIMIT)):
+        raise ValueError(
+            "point outside the int32 voxel range (|p| / resolution must be < 2^31), or not finite"
+        )
+    return scaled.astype(np.int32)
+
+
+def scan_endpoints(
+    points: ArrayLike, origin: ArrayLike, max_range: float, inv_resolution: float
+) -> ScanEndpoints:
+    """Validate a cloud and compute its endpoint voxels.
+
+    Args:
+        points: (N, 3) float points in the map frame, metres. Non-finite rows are dropped.
+        origin: (3,) sensor position in the map frame, metres.
+        max_range: points at distance >= max_range are clipped to it and become misses.
+        inv_resolution: 1 / voxel size, 1/m.
+    """
+    cloud = as_points(points)
+    sensor = np.asarray(origin, dtype=np.float64).reshape(-1)
+    if sensor.shape != (3,) or not np.all(np.isfinite(sensor)):
+        raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
+    if not (np.isfinite(max_range) and max_range > 0):
+        raise ValueError(f"max_range must be a positive finite number of metres, got {max_range!r}")
+    finite = np.isfinite(cloud).all(axis=1)
+    n_nonfinite = int(cloud.shape[0] - np.count_nonzero(finite))
+    if n_nonfinite:
+        cloud = cloud[finite]
+    delta = cloud - sensor
+    squared = delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1] + delta[:, 2] * delta[:, 2]
+    is_miss = squared >= max_range * max_range
+    hits = cloud[~is_miss]
+    miss_delta = delta[is_miss]
+    misses = sensor + (miss_delta / np.sqrt(squared[is_miss])[:, None]) * max_range
+    endpoints = voxels_from_points(np.concatenate([hits, misses]), inv_resolution)
+    origin_voxel = voxels_from_points(sensor[None, :], inv_resolution)[0]
+    return ScanEndpoints(endpoints, int(hits.shape[0]), origin_voxel, n_nonfinite)
+
+
+def apply_scan(
+    grid: VoxelGrid,
+    scan: ScanEndpoints,
+    scan_id: int,
+    options: OccupancyOptions,
+    chunk_filter: ChunkFilter | None = None,
+) -> ScanResult:
+    """Apply one scan to ``grid``: hits, then misses, then free space along every ray.
+
+    Every cell changes at most once per scan and hit endpoints are never carved free by
+    other rays of the same scan. ``scan_id`` must be larger than every earlier id used
+    with this grid.
+    """
+    n_end = scan.endpoints.shape[0]
+    ray_todo = np.zeros(n_end, dtype=np.uint8)
+    progress = np.zeros(3, dtype=np.int64)
+    counters = np.zeros(k.N_COUNTERS, dtype=np.int64)
+    if chunk_filter is None:
+        n, offset = 0, 0
+        lut_lo = np.zeros(3, dtype=np.int64)
+        active = np.zeros((1, 1, 1), dtype=np.uint8)
+        dirty = np.zeros((1, 1, 1), dtype=np.uint8)
+    else:
+        n, offset = chunk_filter.voxels_per_chunk, chunk_filter.offset
+        lut_lo, active, dirty = chunk_filter.lut_lo, chunk_filter.active, chunk_filter.dirty
+    endpoints = np.ascontiguousarray(scan.endpoints, dtype=np.int32)
+    while not k.insert_scan(
+        *grid.kernel_arrays,
+        *grid.scan_scratch,
+        endpoints,
+        scan.n_hits,
+        scan.origin,
+        ray_todo,
+        scan_id,
+        options.hit_logodds,
+        options.miss_logodds,
+        options.clamp_min_logodds,
+        options.clamp_max_logodds,
+        n,
+        offset,
+        active,
+        lut_lo,
+        dirty,
+        progress,
+        counters,
+    ):
+        grid.grow(_blocks_wanted(scan, int(progress[1])))
+    return ScanResult(
+        dropped_points=int(counters[k.COUNT_DROPPED]),
+        changed_cells=int(counters[k.COUNT_CHANGED]),
+        ray_voxels=int(counters[k.COUNT_RAY_VOXELS]),
+    )
+
+
+def _blocks_wanted(scan: ScanEndpoints, index: int) -> int:
+    """Worst case of new blocks for the ray at ``index`` plus slack for the rest."""
+    if index >= scan.endpoints.shape[0]:
+        return 64
+    steps = int(np.abs(scan.endpoints[index].astype(np.int64) - scan.origin).max())
+    return steps + 1 + 1024

@@ -1,0 +1,40 @@
+"""Each kernel run through its Python function (``.py_func``) agrees with the compiled one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.grid import OccupancyMap, _kernels
+
+TOP_LEVEL_KERNELS = [
+    "insert_scan",
+    "lookup_cells",
+    "gather_cells",
+    "clear_box",
+    "set_cells",
+    "rebuild_table",
+    "ray_walk",
+]
+
+
+def scenario() -> tuple[dict[tuple[int, int, int], int], list[bool]]:
+    rng = np.random.default_rng(11)
+    m = OccupancyMap(0.25)
+    for _ in range(3):
+        m.insert_point_cloud(rng.uniform(-4, 4, (40, 3)), (0.1, 0.2, -0.3), 3.0)
+    m.grid.clear_box(np.array([0, 0, 0]), np.array([6, 6, 6]))
+    m.set_cells([[1, 2, 3], [-9, 0, 40]], [5, -7])
+    voxels, values = m.cells()
+    cells = {(int(v[0]), int(v[1]), int(v[2])): int(x) for v, x in zip(voxels, values, strict=True)}
+    occupied: list[bool] = m.is_occupied(rng.uniform(-4, 4, (50, 3))).tolist()
+    return cells, occupied
+
+
+def test_python_functions_match_compiled_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    compiled = scenario()
+    for name in TOP_LEVEL_KERNELS:
+        monkeypatch.setattr(_kernels, name, getattr(_kernels, name).py_func)
+    interpreted = scenario()
+    assert interpreted == compiled
+    assert len(compiled[0]) > 100

@@ -1,0 +1,818 @@
+"""``ChunkIO``: asynchronous chunk loads and saves on thread pools (SPEC A10, C §8.3).
+
+The only module with threads. The rolling map (the single writer of the in-memory grid)
+calls every public method from its mapping thread; workers only turn bytes into cells and
+back, and their results are merged at one point, :meth:`ChunkIO.poll`.
+
+Loads run on ``num_load_threads`` workers, highest priority first (equal priorities in
+request order). The executor is FIFO, so every request submits one generic job that pops
+the best entry of our own heap when it runs; cancelled or re-prioritised entries are skipped.
+
+Saves run on ``num_save_threads`` workers in FIFO order. Each key has an ordered list of
+operations (saves and set-asides). One worker at a time owns a key (a per-key lock that
+never blocks a worker: a job finding its key owned leaves the work to the owner) and runs
+that key's operations in submission order; consecutive saves of one key collapse into one
+write of the newest snapshot, so an older snapshot can never overwrite a newer one. A
+snapshot stays in memory until it is on disk, which gives the two properties the original
+lacked (SPEC D1, D2):
+
+* a load of a key with a save queued, running or failed is served from that snapshot at
+  once (never from a half-written or stale file);
+* a save that fails (disk full, read-only disk, any exception) keeps its snapshot, is
+  reported by :meth:`~ChunkIO.poll` as a :class:`SaveFailure`, can be re-queued with
+  :meth:`~ChunkIO.retry_failed_saves`, and makes :meth:`~ChunkIO.close` raise
+  :class:`UnsavedChunksError` naming the key.
+
+Decisions:
+
+* A load of a key with no file returns ``cells=None`` and ``error=None`` (source
+  ``"disk"``): "never saved", the map creates an empty chunk. It counts as completed.
+* A load whose last queued operation is a set-aside returns ``cells=None`` from memory:
+  the file is on its way to the quarantine, the key is no longer on disk.
+* Checksum, format and resolution errors move the file to ``<root>/_quarantine`` (reason
+  ``corrupt`` or ``wrong_resolution``); read errors (``StorageError``/``OSError``) do not.
+* Cells are validated when a :class:`ChunkCells` is built and copied into read-only arrays,
+  so a snapshot cannot change after ``submit_save``; voxel order is not preserved by a disk
+  round trip (files store cells sorted by block).
+* ``loads_completed`` counts every load that finished without an error (including those
+  served from memory, also counted in ``loads_from_memory``); ``saves_completed`` counts
+  save requests whose data is on disk (a snapshot superseded by a newer one of the same key
+  counts when the newer one is written); ``saves_failed`` counts failed write attempts.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_key
+from rolling_bonxai.errors import ChunkFormatError, StorageError
+from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.storage.filesystem import FileChunkStore
+from rolling_bonxai.types import ChunkKey
+
+__all__ = [
+    "ChunkCells",
+    "ChunkIO",
+    "IOStats",
+    "LoadResult",
+    "SaveFailure",
+    "UnsavedChunksError",
+]
+
+log = logging.getLogger(__name__)
+
+_RESOLUTION_TOLERANCE = 5e-7 * (1.0 + 1e-9)  # six decimals in the header (%lf), float slack
+_INT32_MIN = -(2**31)
+_INT32_MAX = 2**31 - 1
+_MAX_LISTED_KEYS = 20
+
+
+# ---------------------------------------------------------------------------------------------
+# Value types
+# ---------------------------------------------------------------------------------------------
+
+
+def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
+    arr = np.asarray(values)
+    if arr.size == 0:
+        arr = arr.astype(np.int32)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must be an integer array, got dtype {arr.dtype}")
+    if arr.ndim != ndim or (ndim == 2 and arr.shape[1] != 3):
+        shape = "(K, 3)" if ndim == 2 else "(K,)"
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if arr.size and arr.dtype != np.int32:
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < _INT32_MIN or hi > _INT32_MAX:
+            raise ValueError(f"{name} must fit int32, got values in [{lo}, {hi}]")
+    out = np.array(arr, dtype=np.int32, order="C", copy=True)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class ChunkCells:
+    """The cells of one chunk, as saved to or loaded from disk.
+
+    Both arrays are private read-only copies (the constructor copies), so a snapshot handed
+    to :meth:`ChunkIO.submit_save` cannot change afterwards.
+
+    Attributes:
+        voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
+        logodds: (K,) int32 fixed-point log-odds (scale 1e6), aligned with ``voxels``.
+
+    Raises:
+        ValueError: On bad shapes, non-integer dtypes, values outside int32 or lengths that
+            differ.
+    """
+
+    voxels: NDArray[np.int32]
+    logodds: NDArray[np.int32]
+
+    def __post_init__(self) -> None:
+        vox = _frozen_int32("voxels", self.voxels, 2)
+        lo = _frozen_int32("logodds", self.logodds, 1)
+        if vox.shape[0] != lo.shape[0]:
+            raise ValueError(
+                f"voxels and logodds differ in length: {vox.shape[0]} != {lo.shape[0]}"
+            )
+        object.__setattr__(self, "voxels", vox)
+        object.__setattr__(self, "logodds", lo)
+
+    @classmethod
+    def empty(cls) -> ChunkCells:
+        """A chunk without cells."""
+        return cls(np.zeros((0, 3), dtype=np.int32), np.zeros(0, dtype=np.int32))
+
+    def __len__(self) -> int:
+        return int(self.logodds.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the two arrays."""
+        return int(self.voxels.nbytes + self.logodds.nbytes)
+
+
+@dataclass(frozen=True, slots=True)
+class LoadResult:
+    """A finished load, returned once by :meth:`ChunkIO.poll`.
+
+    Attributes:
+        key: Chunk coordinate (cx, cy, cz).
+        cells: The chunk's cells; ``None`` if there is no file for the key (never saved, or
+            set aside) or the load failed.
+        source: ``"memory"`` if served from a snapshot whose save was not yet written,
+            ``"disk"`` otherwise.
+        error: Why the load failed (``ChunkFormatError`` for a bad file, ``StorageError`` or
+            ``OSError`` for a read failure, or any unexpected exception); ``None`` on success.
+        quarantined_to: Where a bad file was moved (``<root>/_quarantine/...``), else ``None``.
+        foreign_cells: Cells of the file lying outside the chunk (dropped, SPEC D5).
+    """
+
+    key: ChunkKey
+    cells: ChunkCells | None
+    source: Literal["disk", "memory"]
+    error: Exception | None = None
+    quarantined_to: Path | None = None
+    foreign_cells: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SaveFailure:
+    """A failed save or set-aside of ``key``; the snapshot is still held in memory.
+
+    Attributes:
+        key: Chunk coordinate (cx, cy, cz).
+        error: The exception (usually ``StorageError`` naming the path and "disk full" etc.).
+    """
+
+    key: ChunkKey
+    error: Exception
+
+
+@dataclass(frozen=True, slots=True)
+class IOStats:
+    """A snapshot of :class:`ChunkIO` counters (see the module docstring for their meaning).
+
+    ``load_seconds`` and ``save_seconds`` sum worker wall time (decode + read, encode +
+    write), so ``bytes_read / load_seconds`` is a per-worker throughput in B/s.
+    """
+
+    loads_requested: int
+    loads_completed: int
+    loads_from_memory: int
+    loads_failed: int
+    loads_cancelled: int
+    saves_requested: int
+    saves_completed: int
+    saves_failed: int
+    pending_loads: int
+    pending_saves: int
+    bytes_read: int
+    bytes_written: int
+    load_seconds: float
+    save_seconds: float
+    quarantined: int
+
+
+class UnsavedChunksError(StorageError):
+    """Raised by :meth:`ChunkIO.close` when some chunks could not be written.
+
+    Attributes:
+        keys: The chunk keys whose data is still only in memory (see
+            :meth:`ChunkIO.snapshot`).
+    """
+
+    def __init__(self, message: str, keys: frozenset[ChunkKey]) -> None:
+        super().__init__(message)
+        self.keys = keys
+
+
+# ---------------------------------------------------------------------------------------------
+# Internal state
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _SaveOp:
+    cells: ChunkCells
+
+
+@dataclass(frozen=True, slots=True)
+class _AsideOp:
+    reason: str
+
+
+@dataclass(slots=True)
+class _KeyOps:
+    """Outstanding disk operations of one key, in submission order."""
+
+    ops: deque[_SaveOp | _AsideOp] = field(default_factory=deque)
+    owned: bool = False  # a worker is running this key's operations
+    jobs: int = 0  # submitted jobs for this key not yet finished
+    failed_seq: int = -1  # jobs submitted at or before this sequence number skip
+    error: Exception | None = None  # why the last attempt failed; None if it did not
+
+
+class ChunkIO:
+    """Loads and saves chunks on two thread pools; the mapping thread polls the results.
+
+    Args:
+        store: The chunk store (thread-safe).
+        coordinate_system: Gives the configured resolution and each chunk's voxel bounds.
+        num_load_threads: Load workers, >= 1 (``rolling.io.num_load_threads``).
+        num_save_threads: Save workers, >= 1 (``rolling.io.num_save_threads``).
+        clock_ns: Wall clock in ns since the Unix epoch, called by the workers for the
+            ``.timestamp`` fields and quarantine names.
+
+    Raises:
+        ValueError: If a thread count is below 1.
+    """
+
+    def __init__(
+        self,
+        store: FileChunkStore,
+        coordinate_system: ChunkCoordinateSystem,
+        num_load_threads: int = 3,
+        num_save_threads: int = 1,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        for name, value in (
+            ("num_load_threads", num_load_threads),
+            ("num_save_threads", num_save_threads),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self._store = store
+        self._cs = coordinate_system
+        self._resolution = float(coordinate_system.resolution)
+        self._clock_ns = clock_ns
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # a load or save job finished
+        self._closing = False
+        self._closed = False
+        self._seq = 0
+        # loads
+        self._heap: list[tuple[float, int, ChunkKey]] = []
+        self._queued: dict[ChunkKey, tuple[float, int, ChunkKey]] = {}
+        self._running: set[ChunkKey] = set()
+        self._finished: list[LoadResult] = []
+        self._finished_keys: set[ChunkKey] = set()
+        # saves
+        self._keys: dict[ChunkKey, _KeyOps] = {}
+        self._save_jobs = 0
+        self._failures: list[SaveFailure] = []
+        self._internal_errors: list[BaseException] = []
+        # counters
+        self._loads_requested = 0
+        self._loads_completed = 0
+        self._loads_from_memory = 0
+        self._loads_failed = 0
+        self._loads_cancelled = 0
+        self._saves_requested = 0
+        self._saves_completed = 0
+        self._saves_failed = 0
+        self._load_seconds = 0.0
+        self._save_seconds = 0.0
+        self._load_pool = ThreadPoolExecutor(num_load_threads, "rolling-bonxai-load")
+        self._save_pool = ThreadPoolExecutor(num_save_threads, "rolling-bonxai-save")
+
+    def __enter__(self) -> ChunkIO:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"ChunkIO(root={str(self._store.root)!r}, closed={self._closed})"
+
+    # ------------------------------------------------------------------ queries
+
+    def on_disk(self, key: ChunkKey) -> bool:
+        """Whether the key has data to load: a file, or a snapshot whose save is pending.
+
+        False while a set-aside of the key is the last operation queued for it. O(1), no
+        filesystem access.
+        """
+        key = as_chunk_key(key)
+        with self._lock:
+            state = self._keys.get(key)
+            if state is not None and state.ops:
+                return isinstance(state.ops[-1], _SaveOp)
+        return self._store.contains(key)
+
+    def snapshot(self, key: ChunkKey) -> ChunkCells | None:
+        """The newest snapshot of ``key`` held in memory (save pending or failed), else None."""
+        key = as_chunk_key(key)
+        with self._lock:
+            return self._snapshot_locked(key)
+
+    def _snapshot_locked(self, key: ChunkKey) -> ChunkCells | None:
+        state = self._keys.get(key)
+        if state is None or not state.ops:
+            return None
+        last = state.ops[-1]
+        return last.cells if isinstance(last, _SaveOp) else None
+
+    def pending_loads(self) -> frozenset[ChunkKey]:
+        """Keys whose load is queued, running, or finished but not yet returned by poll."""
+        with self._lock:
+            return frozenset(self._queued) | self._running | self._finished_keys
+
+    def pending_saves(self) -> frozenset[ChunkKey]:
+        """Keys with save or set-aside work queued or running (not those waiting for retry)."""
+        with self._lock:
+            return frozenset(k for k, s in self._keys.items() if s.ops and s.error is None)
+
+    def unsaved_keys(self) -> frozenset[ChunkKey]:
+        """Keys whose last write attempt failed; their data is held in memory only."""
+        with self._lock:
+            return frozenset(k for k, s in self._keys.items() if s.ops and s.error is not None)
+
+    def stats(self) -> IOStats:
+        """A snapshot of the counters."""
+        with self._lock:
+            pending_loads = len(self._queued) + len(self._running) + len(self._finished_keys)
+            pending_saves = sum(1 for s in self._keys.values() if s.ops and s.error is None)
+            return IOStats(
+                loads_requested=self._loads_requested,
+                loads_completed=self._loads_completed,
+                loads_from_memory=self._loads_from_memory,
+                loads_failed=self._loads_failed,
+                loads_cancelled=self._loads_cancelled,
+                saves_requested=self._saves_requested,
+                saves_completed=self._saves_completed,
+                saves_failed=self._saves_failed,
+                pending_loads=pending_loads,
+                pending_saves=pending_saves,
+                bytes_read=self._store.bytes_read,
+                bytes_written=self._store.bytes_written,
+                load_seconds=self._load_seconds,
+                save_seconds=self._save_seconds,
+                quarantined=self._store.quarantined_count,
+            )
+
+    # ------------------------------------------------------------------ loads
+
+    def _check_open(self) -> None:
+        if self._closing:
+            raise RuntimeError("ChunkIO is closed")
+
+    def request_load(self, key: ChunkKey, priority: float) -> bool:
+        """Queue a load; higher ``priority`` first, equal priorities in request order.
+
+        A key whose save is pending (queued, running or failed) is served from memory: its
+        result is available at the next :meth:`poll` and no disk read happens.
+
+        Args:
+            key: Chunk coordinate (cx, cy, cz).
+            priority: Finite number; a higher value loads earlier.
+
+        Returns:
+            True if a new load was registered; False if the key's load is already queued,
+            running or waiting to be polled (a queued one takes the higher priority).
+
+        Raises:
+            ValueError: If the key is not three integers or the priority is not finite.
+            RuntimeError: After :meth:`close`.
+        """
+        key = as_chunk_key(key)
+        prio = float(priority)
+        if not math.isfinite(prio):
+            raise ValueError(f"priority must be finite, got {priority!r}")
+        with self._lock:
+            self._check_open()
+            entry = self._queued.get(key)
+            if entry is not None:
+                if -prio < entry[0]:
+                    raised = (-prio, entry[1], key)
+                    self._queued[key] = raised
+                    heapq.heappush(self._heap, raised)
+                return False
+            if key in self._running or key in self._finished_keys:
+                return False
+            self._loads_requested += 1
+            state = self._keys.get(key)
+            if state is not None and state.ops:
+                self._finish_load_locked(
+                    LoadResult(key, self._snapshot_locked(key), "memory"), memory=True
+                )
+                return True
+            self._seq += 1
+            entry = (-prio, self._seq, key)
+            self._queued[key] = entry
+            heapq.heappush(self._heap, entry)
+            self._compact_heap_locked()
+            future = self._load_pool.submit(self._load_job)
+        future.add_done_callback(self._job_done)
+        return True
+
+    def cancel_load(self, key: ChunkKey) -> bool:
+        """Remove a queued (not yet running) load; True if one was removed."""
+        key = as_chunk_key(key)
+        with self._lock:
+            if self._queued.pop(key, None) is None:
+                return False
+            self._loads_cancelled += 1
+            self._compact_heap_locked()
+            return True
+
+    def wait_for_loads(
+        self, keys: Iterable[ChunkKey] | None = None, timeout_s: float | None = None
+    ) -> bool:
+        """Block until the given loads (all if None) are no longer queued or running.
+
+        For callers that need a deterministic map (tests, offline replays); the mapping loop
+        itself only polls.
+
+        Returns:
+            True if they finished (results wait for :meth:`poll`), False on timeout.
+        """
+        wanted = None if keys is None else frozenset(as_chunk_key(k) for k in keys)
+
+        def done() -> bool:
+            if wanted is None:
+                return not self._queued and not self._running
+            return wanted.isdisjoint(self._queued) and wanted.isdisjoint(self._running)
+
+        with self._changed:
+            return self._changed.wait_for(done, timeout_s)
+
+    def _compact_heap_locked(self) -> None:
+        """Drop stale heap entries once they outnumber the live ones."""
+        if len(self._heap) > 2 * len(self._queued) + 64:
+            live = set(self._queued.values())
+            self._heap = [e for e in self._heap if e in live]
+            heapq.heapify(self._heap)
+
+    def _finish_load_locked(self, result: LoadResult, *, memory: bool = False) -> None:
+        self._finished.append(result)
+        self._finished_keys.add(result.key)
+        if result.error is None:
+            self._loads_completed += 1
+            if memory:
+                self._loads_from_memory += 1
+        else:
+            self._loads_failed += 1
+
+    def _load_job(self) -> None:
+        """Pop the best queued load (if any is left) and run it."""
+        with self._lock:
+            key: ChunkKey | None = None
+            while self._heap:
+                entry = heapq.heappop(self._heap)
+                if self._queued.get(entry[2]) == entry:
+                    key = entry[2]
+                    del self._queued[key]
+                    self._running.add(key)
+                    break
+            if key is None:
+                return
+        start = time.perf_counter()
+        result: LoadResult | None = None
+        try:
+            result = self._load_from_disk(key)
+        except Exception as err:  # any failure comes back through poll()
+            log.error("loading chunk %s failed unexpectedly: %r", key, err)
+            result = LoadResult(key, None, "disk", err)
+        finally:
+            with self._changed:
+                self._load_seconds += time.perf_counter() - start
+                self._running.discard(key)
+                if result is not None:
+                    self._finish_load_locked(result)
+                self._changed.notify_all()
+
+    def _load_from_disk(self, key: ChunkKey) -> LoadResult:
+        store = self._store
+        try:
+            data = store.read(key, self._clock_ns())
+        except KeyError:
+            return LoadResult(key, None, "disk")
+        except ChunkFormatError as err:
+            return self._quarantine_bad(key, err, "corrupt")
+        except (StorageError, OSError) as err:
+            log.warning("cannot read chunk %s (file left in place): %s", key, err)
+            return LoadResult(key, None, "disk", err)
+        source = str(store.chunk_path(key))
+        try:
+            decoded = decode_cells(data, source=source)
+        except ChunkFormatError as err:
+            return self._quarantine_bad(key, err, "corrupt")
+        if abs(decoded.resolution - self._resolution) > _RESOLUTION_TOLERANCE:
+            mismatch = ChunkFormatError(
+                f"{source}: written at resolution {decoded.resolution:g}, map uses "
+                f"{self._resolution:g}; set occupancy.resolution to match or use another "
+                "storage folder"
+            )
+            return self._quarantine_bad(key, mismatch, "wrong_resolution")
+        lo, hi = self._cs.chunk_voxel_bounds(key)
+        vox = decoded.voxels
+        inside = np.all((vox >= lo) & (vox < hi), axis=1)
+        foreign = int(inside.size - np.count_nonzero(inside))
+        if foreign:
+            log.warning(
+                "chunk %s: dropped %d of %d cells lying outside the chunk (written by a map "
+                "that stored voxels in two chunks)",
+                key,
+                foreign,
+                inside.size,
+            )
+            cells = ChunkCells(vox[inside], decoded.logodds[inside])
+        else:
+            cells = ChunkCells(vox, decoded.logodds)
+        return LoadResult(key, cells, "disk", foreign_cells=foreign)
+
+    def _quarantine_bad(self, key: ChunkKey, err: ChunkFormatError, reason: str) -> LoadResult:
+        try:
+            moved: Path | None = self._store.quarantine(key, reason, self._clock_ns())
+        except (KeyError, StorageError, OSError) as qerr:
+            log.error("bad chunk %s (%s) could not be moved aside: %s", key, err, qerr)
+            err.add_note(f"moving the file aside failed: {qerr}")
+            moved = None
+        else:
+            log.warning("bad chunk %s moved to %s: %s", key, moved, err)
+        return LoadResult(key, None, "disk", err, moved)
+
+    # ------------------------------------------------------------------ saves
+
+    def submit_save(self, key: ChunkKey, cells: ChunkCells) -> None:
+        """Queue a save of ``cells`` as the chunk ``key`` (FIFO; encoding in the worker).
+
+        The snapshot is held in memory until it is on disk; loads of the key are served
+        from it meanwhile.
+
+        Args:
+            key: Chunk coordinate (cx, cy, cz).
+            cells: The chunk's cells; every voxel must lie inside the chunk.
+
+        Raises:
+            ValueError: If the key is not three integers or a voxel lies outside the chunk.
+            RuntimeError: After :meth:`close`.
+        """
+        key = as_chunk_key(key)
+        if not isinstance(cells, ChunkCells):
+            raise ValueError(f"cells must be a ChunkCells, got {type(cells).__name__}")
+        if len(cells):
+            lo, hi = self._cs.chunk_voxel_bounds(key)
+            outside = ~np.all((cells.voxels >= lo) & (cells.voxels < hi), axis=1)
+            if outside.any():
+                first = tuple(int(v) for v in cells.voxels[int(np.flatnonzero(outside)[0])])
+                raise ValueError(
+                    f"{int(outside.sum())} voxels lie outside chunk {key} (voxel bounds "
+                    f"{tuple(int(v) for v in lo)}..{tuple(int(v) for v in hi)}), e.g. {first}"
+                )
+        with self._lock:
+            self._check_open()
+            self._saves_requested += 1
+            self._queue_op_locked(key, _SaveOp(cells))
+
+    def set_aside(self, key: ChunkKey, reason: str) -> None:
+        """Queue moving the key's files into the quarantine, ordered with its saves.
+
+        Used for stale chunks (temporal policy): the old file is kept aside and a later save
+        of the key creates a new file. A key without files is left alone.
+
+        Raises:
+            ValueError: If the key is not three integers.
+            RuntimeError: After :meth:`close`.
+        """
+        key = as_chunk_key(key)
+        with self._lock:
+            self._check_open()
+            self._queue_op_locked(key, _AsideOp(str(reason)))
+
+    def retry_failed_saves(self) -> int:
+        """Re-queue every key whose last write failed; returns how many were re-queued."""
+        with self._lock:
+            failed = [k for k, s in self._keys.items() if s.ops and s.error is not None]
+            for key in failed:
+                self._submit_save_job_locked(key)
+        if failed:
+            log.info("retrying %d failed chunk saves", len(failed))
+        return len(failed)
+
+    def _queue_op_locked(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
+        state = self._keys.get(key)
+        if state is None:
+            state = self._keys[key] = _KeyOps()
+        state.ops.append(op)
+        self._submit_save_job_locked(key)
+
+    def _submit_save_job_locked(self, key: ChunkKey) -> None:
+        self._seq += 1
+        state = self._keys[key]
+        state.jobs += 1
+        self._save_jobs += 1
+        future = self._save_pool.submit(self._save_job, key, self._seq)
+        future.add_done_callback(self._job_done)
+
+    def _save_job(self, key: ChunkKey, seq: int) -> None:
+        """Run the key's queued operations in order, unless another worker owns the key.
+
+        Jobs submitted before the key's last failure skip: their operations were part of
+        the failed attempt and wait for :meth:`retry_failed_saves` or a newer save.
+        """
+        with self._lock:
+            state = self._keys[key]
+            run = not state.owned and seq > state.failed_seq
+            if run:
+                state.owned = True
+                state.error = None
+        try:
+            if run:
+                self._run_key_ops(key, state)
+        finally:
+            with self._changed:
+                if run and state.owned:  # only if _run_key_ops itself crashed
+                    state.owned = False
+                state.jobs -= 1
+                self._save_jobs -= 1
+                if not state.ops and state.jobs == 0 and self._keys.get(key) is state:
+                    del self._keys[key]
+                self._changed.notify_all()
+
+    def _run_key_ops(self, key: ChunkKey, state: _KeyOps) -> None:
+        """Perform ``state.ops`` from the head until empty or a failure (key is owned)."""
+        while True:
+            with self._lock:
+                if not state.ops:
+                    state.owned = False  # in the same critical section as the check
+                    return
+                head = state.ops[0]
+                count = 1
+                if isinstance(head, _SaveOp):
+                    while count < len(state.ops) and isinstance(state.ops[count], _SaveOp):
+                        count += 1
+                    op: _SaveOp | _AsideOp = state.ops[count - 1]  # newest of the run
+                else:
+                    op = head
+            start = time.perf_counter()
+            error: Exception | None = None
+            try:
+                self._perform(key, op)
+            except Exception as err:  # any failure comes back through poll()
+                error = err
+            elapsed = time.perf_counter() - start
+            with self._lock:
+                self._save_seconds += elapsed
+                if error is None:
+                    for _ in range(count):
+                        state.ops.popleft()
+                    if isinstance(op, _SaveOp):
+                        self._saves_completed += count
+                    continue
+                state.error = error
+                state.failed_seq = self._seq
+                state.owned = False
+                self._failures.append(SaveFailure(key, error))
+                self._saves_failed += 1
+            log.warning("saving chunk %s failed (kept in memory): %s", key, error)
+            return
+
+    def _perform(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
+        if isinstance(op, _SaveOp):
+            data = encode_cells(op.cells.voxels, op.cells.logodds, self._resolution)
+            self._store.write(key, data, self._clock_ns())
+            return
+        try:
+            self._store.quarantine(key, op.reason, self._clock_ns())
+        except KeyError:
+            log.debug("set-aside of chunk %s: no file, nothing to move", key)
+
+    # ------------------------------------------------------------------ poll, flush, close
+
+    def _job_done(self, future: Future[None]) -> None:
+        """Record an exception that escaped a job's own handling (a bug); poll raises it."""
+        if future.cancelled():
+            return
+        err = future.exception()
+        if err is not None:
+            log.error("ChunkIO worker failed: %r", err)
+            with self._lock:
+                self._internal_errors.append(err)
+
+    def poll(self) -> tuple[list[LoadResult], list[SaveFailure]]:
+        """Return finished loads and save failures not returned before. Never blocks.
+
+        Raises:
+            RuntimeError: If a worker job itself crashed (a bug; chained to the exception).
+        """
+        with self._lock:
+            loads, self._finished = self._finished, []
+            failures, self._failures = self._failures, []
+            self._finished_keys.clear()
+            internal, self._internal_errors = self._internal_errors, []
+        if internal:
+            raise RuntimeError(
+                f"{len(internal)} ChunkIO worker job(s) crashed; results may be missing"
+            ) from internal[0]
+        return loads, failures
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until every queued save and set-aside has been attempted (not loads).
+
+        Returns:
+            True if nothing is left unsaved (no failed key) and the wait did not time out.
+        """
+        with self._changed:
+            done = self._changed.wait_for(lambda: self._save_jobs == 0, timeout_s)
+            return done and not any(s.ops for s in self._keys.values())
+
+    def close(self, timeout_s: float | None = None) -> None:
+        """Cancel queued loads, finish running ones, write every pending save, stop threads.
+
+        Failed saves get one more attempt. Idempotent. With a timeout, saves still running
+        when it expires go on in the background (their threads are not killed) and are
+        reported as unsaved.
+
+        Raises:
+            UnsavedChunksError: (a ``StorageError``) after everything else was done, if some
+                snapshots are not on disk; it names the keys and reasons, and the data stays
+                available through :meth:`snapshot`.
+        """
+        deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
+
+        def remaining() -> float | None:
+            return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+        with self._lock:
+            if self._closing:
+                return
+            self._closing = True
+            cancelled = len(self._queued)
+            self._queued.clear()
+            self._heap.clear()
+            self._loads_cancelled += cancelled
+        self.retry_failed_saves()
+        with self._changed:
+            saves_done = self._changed.wait_for(lambda: self._save_jobs == 0, remaining())
+            loads_done = self._changed.wait_for(lambda: not self._running, remaining())
+        self._save_pool.shutdown(wait=saves_done)
+        self._load_pool.shutdown(wait=loads_done)
+        with self._lock:
+            self._closed = True
+            unsaved = {k: s for k, s in self._keys.items() if s.ops}
+        stats = self.stats()
+        log.info(
+            "chunk I/O closed: %d saves written, %d failed, %d loads cancelled",
+            stats.saves_completed,
+            stats.saves_failed,
+            cancelled,
+        )
+        if unsaved:
+            raise self._unsaved_error(unsaved)
+
+    def _unsaved_error(self, unsaved: dict[ChunkKey, _KeyOps]) -> UnsavedChunksError:
+        parts = []
+        for key in sorted(unsaved)[:_MAX_LISTED_KEYS]:
+            err = unsaved[key].error
+            parts.append(f"{key}: {err}" if err is not None else f"{key}: still being written")
+        more = len(unsaved) - _MAX_LISTED_KEYS
+        if more > 0:
+            parts.append(f"... and {more} more")
+        message = (
+            f"{len(unsaved)} chunk(s) could not be saved to {self._store.root} and exist only "
+            "in memory: " + "; ".join(parts)
+        )
+        log.error("%s", message)
+        return UnsavedChunksError(message, frozenset(unsaved))

@@ -604,7 +604,8 @@ class ChunkIO:
         with self._lock:
             self._check_open()
             self._saves_requested += 1
-            self._queue_op_locked(key, _SaveOp(cells))
+            future = self._queue_op_locked(key, _SaveOp(cells))
+        future.add_done_callback(self._job_done)
 
     def set_aside(self, key: ChunkKey, reason: str) -> None:
         """Queue moving the key's files into the quarantine, ordered with its saves.
@@ -619,32 +620,34 @@ class ChunkIO:
         key = as_chunk_key(key)
         with self._lock:
             self._check_open()
-            self._queue_op_locked(key, _AsideOp(str(reason)))
+            future = self._queue_op_locked(key, _AsideOp(str(reason)))
+        future.add_done_callback(self._job_done)
 
     def retry_failed_saves(self) -> int:
         """Re-queue every key whose last write failed; returns how many were re-queued."""
         with self._lock:
             failed = [k for k, s in self._keys.items() if s.ops and s.error is not None]
-            for key in failed:
-                self._submit_save_job_locked(key)
+            futures = [self._submit_save_job_locked(key) for key in failed]
+        for future in futures:
+            future.add_done_callback(self._job_done)
         if failed:
             log.info("retrying %d failed chunk saves", len(failed))
         return len(failed)
 
-    def _queue_op_locked(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
+    def _queue_op_locked(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> Future[None]:
         state = self._keys.get(key)
         if state is None:
             state = self._keys[key] = _KeyOps()
         state.ops.append(op)
-        self._submit_save_job_locked(key)
+        return self._submit_save_job_locked(key)
 
-    def _submit_save_job_locked(self, key: ChunkKey) -> None:
+    def _submit_save_job_locked(self, key: ChunkKey) -> Future[None]:
+        # The caller adds the done-callback after releasing the lock (it may run at once).
         self._seq += 1
         state = self._keys[key]
         state.jobs += 1
         self._save_jobs += 1
-        future = self._save_pool.submit(self._save_job, key, self._seq)
-        future.add_done_callback(self._job_done)
+        return self._save_pool.submit(self._save_job, key, self._seq)
 
     def _save_job(self, key: ChunkKey, seq: int) -> None:
         """Run the key's queued operations in order, unless another worker owns the key.
@@ -735,13 +738,15 @@ class ChunkIO:
         """Return finished loads and save failures not returned before. Never blocks.
 
         Raises:
-            RuntimeError: If a worker job itself crashed (a bug; chained to the exception).
+            RuntimeError: If a worker job itself crashed (a bug; chained to the exception);
+                the results are then kept for the next call.
         """
         with self._lock:
-            loads, self._finished = self._finished, []
-            failures, self._failures = self._failures, []
-            self._finished_keys.clear()
             internal, self._internal_errors = self._internal_errors, []
+            if not internal:  # else results stay for the next poll
+                loads, self._finished = self._finished, []
+                failures, self._failures = self._failures, []
+                self._finished_keys.clear()
         if internal:
             raise RuntimeError(
                 f"{len(internal)} ChunkIO worker job(s) crashed; results may be missing"

@@ -1,0 +1,615 @@
+"""ChunkIO on real files and real threads: ordering, memory snapshots, corruption, full disk."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.chunk_io import (
+    ChunkCells,
+    ChunkIO,
+    LoadResult,
+    SaveFailure,
+    UnsavedChunksError,
+)
+from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
+from rolling_bonxai.errors import ChunkFormatError, StorageError
+from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
+from rolling_bonxai.types import ChunkKey
+
+RES = 0.1
+CS = ChunkCoordinateSystem(RES, 3.2)  # 32 voxels per chunk edge
+WAIT_S = 60.0  # hang guard only, never a performance threshold
+
+Key = ChunkKey
+
+
+def random_cells(
+    rng: np.random.Generator, key: Key, k: int, cs: ChunkCoordinateSystem = CS
+) -> ChunkCells:
+    lo, _ = cs.chunk_voxel_bounds(key)
+    n = cs.voxels_per_chunk
+    flat = rng.choice(n**3, size=k, replace=False)
+    local = np.stack([flat // (n * n), (flat // n) % n, flat % n], axis=1)
+    voxels = (local + lo).astype(np.int32)
+    logodds = rng.integers(-2_000_000, 3_500_000, size=k, dtype=np.int32)
+    return ChunkCells(voxels, logodds)
+
+
+def canonical(cells: ChunkCells) -> tuple[np.ndarray, np.ndarray]:
+    order = np.lexsort((cells.voxels[:, 2], cells.voxels[:, 1], cells.voxels[:, 0]))
+    return cells.voxels[order], cells.logodds[order]
+
+
+def assert_same(got: ChunkCells | None, want: ChunkCells) -> None:
+    assert got is not None
+    gv, gl = canonical(got)
+    wv, wl = canonical(want)
+    assert gv.dtype == np.int32 and gl.dtype == np.int32
+    np.testing.assert_array_equal(gv, wv)
+    np.testing.assert_array_equal(gl, wl)
+
+
+def file_cells(store: FileChunkStore, key: Key) -> ChunkCells:
+    decoded = decode_cells(store.read(key, 0))
+    return ChunkCells(decoded.voxels, decoded.logodds)
+
+
+def load(io: ChunkIO, key: Key, priority: float = 1.0) -> LoadResult:
+    """Request one load, wait for it and return its result."""
+    io.request_load(key, priority)
+    assert io.wait_for_loads([key], timeout_s=WAIT_S)
+    loads, failures = io.poll()
+    assert failures == []
+    assert [r.key for r in loads] == [key]
+    return loads[0]
+
+
+def io_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("rolling-bonxai-")]
+
+
+@pytest.fixture
+def make_io(tmp_path: Path) -> Iterator[Callable[..., ChunkIO]]:
+    """Build ChunkIOs on ``tmp_path / "map"``; any left open are closed at the end."""
+    made: list[ChunkIO] = []
+
+    def make(root: Path | None = None, **kwargs: object) -> ChunkIO:
+        store = FileChunkStore(root if root is not None else tmp_path / "map")
+        io = ChunkIO(store, kwargs.pop("cs", CS), **kwargs)  # type: ignore[arg-type]
+        made.append(io)
+        return io
+
+    yield make
+    for io in made:
+        with contextlib.suppress(StorageError):
+            io.close()
+
+
+# ---------------------------------------------------------------- values and validation
+
+
+def test_chunk_cells_validation_and_copy() -> None:
+    src_v = np.array([[1, 2, 3], [4, 5, 6]], dtype=np.int64)
+    src_l = np.array([7, -8], dtype=np.int16)
+    cells = ChunkCells(src_v, src_l)  # type: ignore[arg-type]
+    src_v[0, 0] = 99
+    assert cells.voxels.dtype == np.int32 and cells.logodds.dtype == np.int32
+    assert cells.voxels[0, 0] == 1
+    assert not cells.voxels.flags.writeable and not cells.logodds.flags.writeable
+    assert len(cells) == 2 and cells.nbytes == 2 * 3 * 4 + 2 * 4
+    empty = ChunkCells.empty()
+    assert len(empty) == 0 and empty.voxels.shape == (0, 3) and empty.nbytes == 0
+    with pytest.raises(ValueError, match="shape"):
+        ChunkCells(np.zeros((2, 2), np.int32), np.zeros(2, np.int32))
+    with pytest.raises(ValueError, match="differ in length"):
+        ChunkCells(np.zeros((2, 3), np.int32), np.zeros(3, np.int32))
+    with pytest.raises(ValueError, match="integer"):
+        ChunkCells(np.zeros((1, 3)), np.zeros(1, np.int32))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="int32"):
+        ChunkCells(np.full((1, 3), 2**31, np.int64), np.zeros(1, np.int32))
+
+
+def test_constructor_and_argument_validation(
+    make_io: Callable[..., ChunkIO], tmp_path: Path
+) -> None:
+    store = FileChunkStore(tmp_path / "v")
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="num_load_threads"):
+            ChunkIO(store, CS, num_load_threads=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="num_save_threads"):
+            ChunkIO(store, CS, num_save_threads=bad)  # type: ignore[arg-type]
+    io = make_io()
+    with pytest.raises(ValueError, match="finite"):
+        io.request_load((0, 0, 0), float("nan"))
+    with pytest.raises(ValueError, match="chunk key"):
+        io.request_load((0, 0), 1.0)  # type: ignore[arg-type]
+    outside = ChunkCells(np.array([[16, 0, 0]], np.int32), np.array([1], np.int32))
+    with pytest.raises(ValueError, match=r"outside chunk \(0, 0, 0\)"):
+        io.submit_save((0, 0, 0), outside)
+    io.submit_save((1, 0, 0), outside)  # voxel 16 belongs to chunk 1
+    assert io.flush(timeout_s=WAIT_S)
+
+
+# ---------------------------------------------------------------- round trips
+
+
+def test_round_trip_bit_identical(make_io: Callable[..., ChunkIO], tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    keys: list[Key] = [(0, 0, 0), (-1, 2, -3), (5, -7, 0), (-40, 0, 9)]
+    saved = {k: random_cells(rng, k, int(rng.integers(1, 3000))) for k in keys}
+    saved[(2, 2, 2)] = ChunkCells.empty()
+    writer = make_io(num_save_threads=2)
+    for key, cells in saved.items():
+        writer.submit_save(key, cells)
+    assert writer.flush(timeout_s=WAIT_S)
+    assert writer.pending_saves() == frozenset() and writer.unsaved_keys() == frozenset()
+    writer.close()
+    s = writer.stats()
+    assert (s.saves_requested, s.saves_completed, s.saves_failed) == (5, 5, 0)
+    assert s.bytes_written > 0 and s.save_seconds > 0.0
+
+    reader = make_io()  # a fresh store re-indexes the folder
+    for key in saved:
+        assert reader.on_disk(key)
+        assert reader.request_load(key, 1.0)
+    assert not reader.on_disk((9, 9, 9))
+    assert reader.wait_for_loads(timeout_s=WAIT_S)
+    loads, failures = reader.poll()
+    assert failures == []
+    assert {r.key for r in loads} == set(saved)
+    for r in loads:
+        assert r.source == "disk" and r.error is None and r.foreign_cells == 0
+        assert r.quarantined_to is None
+        assert_same(r.cells, saved[r.key])
+    s = reader.stats()
+    assert (s.loads_requested, s.loads_completed, s.loads_failed) == (5, 5, 0)
+    assert s.loads_from_memory == 0 and s.pending_loads == 0 and s.bytes_read > 0
+
+
+def test_missing_file_is_empty_result(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io()
+    r = load(io, (3, 3, 3))
+    assert r == LoadResult((3, 3, 3), None, "disk", None, None, 0)
+    assert io.stats().loads_completed == 1
+
+
+# ---------------------------------------------------------------- load ordering
+
+
+def test_priority_order_folding_and_cancel(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io(num_load_threads=1)
+    store = io._store
+    rng = np.random.default_rng(2)
+    gate: Key = (0, 0, 0)
+    keys: list[Key] = [(i, 0, 1) for i in range(1, 13)]
+    for key in [gate, *keys]:
+        store.write(key, encode_cells(*canonical(random_cells(rng, key, 10)), RES), 1)
+    prios = {key: float(p) for key, p in zip(keys, rng.permutation(len(keys)), strict=True)}
+    prios[keys[0]] = prios[keys[1]] = 100.0  # equal priorities: request order
+    with store._locked(gate):  # the single worker blocks on its first read
+        assert io.request_load(gate, 1e9)  # highest: whatever the timing, it is popped first
+        for key in keys:
+            assert io.request_load(key, prios[key])
+        assert not io.request_load(keys[2], -5.0)  # folded, priority kept
+        assert not io.request_load(keys[3], 1000.0)  # folded, priority raised
+        prios[keys[3]] = 1000.0
+        assert not io.request_load(gate, 1.0)  # queued or running: folded either way
+        assert io.cancel_load(keys[4])
+        assert not io.cancel_load(keys[4])
+        assert not io.cancel_load((50, 50, 50))
+        assert io.pending_loads() == frozenset([gate, *keys]) - {keys[4]}
+        loads, _ = io.poll()
+        assert loads == []
+    assert io.wait_for_loads(timeout_s=WAIT_S)
+    assert io.pending_loads() == frozenset([gate, *keys]) - {keys[4]}  # finished, not polled
+    assert not io.request_load(keys[5], 1.0)  # finished but not polled: folded
+    loads, _ = io.poll()
+    assert io.pending_loads() == frozenset()
+    expected = sorted((k for k in keys if k != keys[4]), key=lambda k: -prios[k])  # stable
+    assert [r.key for r in loads] == [gate, *expected]
+    assert all(r.error is None and r.cells is not None for r in loads)
+    s = io.stats()
+    assert (s.loads_requested, s.loads_completed, s.loads_cancelled) == (13, 12, 1)
+    assert io.request_load(keys[5], 1.0)  # polled: a new request is accepted
+
+
+def test_close_cancels_queued_loads(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io(num_load_threads=1)
+    store = io._store
+    gate: Key = (0, 0, 0)
+    store.write(gate, encode_cells(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), RES), 1)
+    with store._locked(gate):
+        io.request_load(gate, 10.0)
+        for i in range(1, 6):
+            io.request_load((i, 0, 0), 1.0)
+        closer = threading.Thread(target=io.close)
+        closer.start()
+        deadline = time.monotonic() + WAIT_S
+        while io.pending_loads() != {gate} and time.monotonic() < deadline:
+            time.sleep(0.001)  # waits for a state, not a duration
+        assert io.pending_loads() == {gate}
+        with pytest.raises(RuntimeError, match="closed"):
+            io.request_load((9, 0, 0), 1.0)
+    closer.join(WAIT_S)
+    assert not closer.is_alive()
+    loads, _ = io.poll()
+    assert [r.key for r in loads] == [gate]
+    assert io.stats().loads_cancelled == 5
+    assert io_threads() == []
+
+
+# ---------------------------------------------------------------- saves and memory snapshots
+
+
+def test_save_in_flight_is_served_from_memory(make_io: Callable[..., ChunkIO]) -> None:
+    """D2: evict and re-request at once; the load must equal the last saved snapshot."""
+    rng = np.random.default_rng(3)
+    io = make_io(num_save_threads=3)
+    key: Key = (-1, 0, 2)
+    last = ChunkCells.empty()
+    sources = set()
+    for i in range(100):
+        last = random_cells(rng, key, int(rng.integers(0, 400)))
+        io.submit_save(key, last)
+        assert io.on_disk(key)
+        if i % 7 == 6:  # now and then the save lands first: the load reads the file
+            assert io.flush(timeout_s=WAIT_S)
+        r = load(io, key)
+        assert r.error is None
+        sources.add(r.source)
+        if r.source == "memory":
+            assert r.cells is last
+        assert_same(r.cells, last)
+    assert "disk" in sources
+    assert io.flush(timeout_s=WAIT_S)
+    assert_same(load(io, key).cells, last)
+    assert_same(file_cells(io._store, key), last)
+    s = io.stats()
+    assert s.saves_requested == s.saves_completed == 100
+    assert s.loads_requested == 101 and s.loads_from_memory <= 100
+
+
+def test_blocked_save_served_from_memory_and_newest_written(
+    make_io: Callable[..., ChunkIO],
+) -> None:
+    rng = np.random.default_rng(4)
+    io = make_io(num_save_threads=3)
+    store = io._store
+    key: Key = (2, -2, 0)
+    old, mid, new = (random_cells(rng, key, 50) for _ in range(3))
+    store.write(key, encode_cells(old.voxels, old.logodds, RES), 1)
+    with store._locked(key):  # the first save job blocks inside the write
+        io.submit_save(key, mid)
+        io.submit_save(key, new)
+        assert io.pending_saves() == {key}
+        r = load(io, key)
+        assert r.source == "memory" and r.cells is new
+        io.submit_save(key, mid)
+        r = load(io, key)
+        assert r.source == "memory" and r.cells is mid
+        assert io.snapshot(key) is mid
+        io.submit_save(key, new)
+        assert not io.flush(timeout_s=0.0)  # a save is still running
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.snapshot(key) is None and io.pending_saves() == frozenset()
+    assert_same(file_cells(store, key), new)
+    assert io.stats().saves_completed == 4
+    assert io.stats().loads_from_memory == 2
+
+
+def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO]) -> None:
+    rng = np.random.default_rng(5)
+    io = make_io(num_save_threads=3)
+    newest = {}
+    for round_ in range(3):
+        for i in range(20):
+            key = (i, round_, 0)
+            for _ in range(int(rng.integers(2, 5))):
+                newest[key] = random_cells(rng, key, int(rng.integers(1, 200)))
+                io.submit_save(key, newest[key])
+    assert io.flush(timeout_s=WAIT_S)
+    fresh = FileChunkStore(io._store.root)
+    assert fresh.keys() == set(newest)
+    for key, cells in newest.items():
+        assert_same(file_cells(fresh, key), cells)
+
+
+def test_set_aside_is_ordered_with_saves(make_io: Callable[..., ChunkIO]) -> None:
+    rng = np.random.default_rng(6)
+    io = make_io(num_save_threads=2)
+    store = io._store
+    key: Key = (0, 1, 0)
+    stale, fresh = random_cells(rng, key, 30), random_cells(rng, key, 40)
+    with store._locked(key):
+        io.submit_save(key, stale)
+        io.set_aside(key, "stale")
+        assert not io.on_disk(key)  # on its way to the quarantine
+        r = load(io, key)
+        assert (r.source, r.cells, r.error) == ("memory", None, None)
+        io.submit_save(key, fresh)
+        assert io.on_disk(key)
+    assert io.flush(timeout_s=WAIT_S)
+    assert_same(file_cells(store, key), fresh)
+    moved = sorted((store.root / QUARANTINE_DIR).glob("0_1_0.stale.*.chunk"))
+    assert len(moved) == 1
+    aside = decode_cells(moved[0].read_bytes())
+    assert_same(ChunkCells(aside.voxels, aside.logodds), stale)
+    io.set_aside((7, 7, 7), "stale")  # nothing on disk: a no-op, not a failure
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.poll() == ([], [])
+    assert io.stats().quarantined == 1
+
+
+# ---------------------------------------------------------------- bad files
+
+
+@pytest.mark.parametrize("damage", ["bitflip", "truncate", "garbage"])
+def test_corrupt_file_is_quarantined(make_io: Callable[..., ChunkIO], damage: str) -> None:
+    rng = np.random.default_rng(7)
+    io = make_io()
+    store = io._store
+    key: Key = (1, 1, -1)
+    cells = random_cells(rng, key, 300)
+    if damage == "garbage":  # valid checksum, undecodable content
+        store.write(key, b"Bonxai::VoxelGrid<nonsense>\n1234", 1)
+    else:
+        io.submit_save(key, cells)
+        assert io.flush(timeout_s=WAIT_S)
+        path = store.chunk_path(key)
+        data = bytearray(path.read_bytes())
+        if damage == "bitflip":
+            data[len(data) // 2] ^= 0x10
+        else:
+            del data[len(data) // 3 :]
+        path.write_bytes(bytes(data))
+    bad = store.chunk_path(key).read_bytes()
+    r = load(io, key)
+    assert isinstance(r.error, ChunkFormatError) and r.cells is None
+    assert r.quarantined_to is not None and r.quarantined_to.parent.name == QUARANTINE_DIR
+    assert ".corrupt." in r.quarantined_to.name
+    assert r.quarantined_to.read_bytes() == bad  # moved, never rewritten
+    assert not store.chunk_path(key).exists() and not io.on_disk(key)
+    s = io.stats()
+    assert (s.loads_failed, s.quarantined) == (1, 1)
+
+
+def test_wrong_resolution_is_rejected(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io()
+    store = io._store
+    key: Key = (0, 0, 0)
+    store.write(key, encode_cells(np.array([[1, 1, 1]], np.int32), np.array([5], np.int32), 0.2), 1)
+    r = load(io, key)
+    assert isinstance(r.error, ChunkFormatError)
+    assert "written at resolution 0.2, map uses 0.1" in str(r.error)
+    assert r.quarantined_to is not None and r.quarantined_to.is_file()
+
+
+def test_resolution_compared_at_six_decimals(make_io: Callable[..., ChunkIO]) -> None:
+    res = 0.1234567  # the header says 0.123457
+    cs = ChunkCoordinateSystem(res, res * 8)
+    io = make_io(cs=cs)
+    cells = ChunkCells(np.array([[0, 1, 2]], np.int32), np.array([-3], np.int32))
+    io.submit_save((0, 0, 0), cells)
+    assert io.flush(timeout_s=WAIT_S)
+    assert b"(0.123457)\n" in io._store.chunk_path((0, 0, 0)).read_bytes()
+    r = load(io, (0, 0, 0))
+    assert r.error is None and r.source == "disk"
+    assert_same(r.cells, cells)
+
+
+def test_foreign_cells_dropped_and_counted(
+    make_io: Callable[..., ChunkIO], caplog: pytest.LogCaptureFixture
+) -> None:
+    rng = np.random.default_rng(8)
+    io = make_io()
+    key: Key = (0, 0, 0)
+    inside = random_cells(rng, key, 100)
+    foreign_v = np.array([[16, 0, 0], [-17, 0, 0], [0, 0, 40], [5, 16, -16]], np.int32)
+    vox = np.concatenate([inside.voxels, foreign_v])
+    lo = np.concatenate([inside.logodds, np.full(4, 777, np.int32)])
+    io._store.write(key, encode_cells(vox, lo, RES), 1)
+    with caplog.at_level(logging.WARNING, logger="rolling_bonxai.chunk_io"):
+        r = load(io, key)
+    assert r.error is None and r.foreign_cells == 4
+    assert_same(r.cells, inside)
+    assert "dropped 4 of 104 cells" in caplog.text
+
+
+def test_read_error_does_not_move_the_file(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io()
+    store = io._store
+    key: Key = (0, 0, 0)
+    store.write(key, encode_cells(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), RES), 1)
+    path = store.chunk_path(key)
+    path.unlink()
+    path.mkdir()  # reading it fails with an OSError (EISDIR) like a transient I/O error
+    r = load(io, key)
+    assert isinstance(r.error, StorageError) and not isinstance(r.error, ChunkFormatError)
+    assert r.quarantined_to is None and path.exists()
+    assert io.stats().quarantined == 0
+
+
+# ---------------------------------------------------------------- failures come back
+
+
+def test_worker_exceptions_come_back_through_poll(make_io: Callable[..., ChunkIO]) -> None:
+    broken = threading.Event()
+
+    def clock() -> int:
+        if broken.is_set():
+            raise RuntimeError("clock broke")
+        return time.time_ns()
+
+    io = make_io(clock_ns=clock, num_load_threads=2, num_save_threads=2)
+    key: Key = (0, 0, 0)
+    cells = ChunkCells(np.array([[1, 2, 3]], np.int32), np.array([9], np.int32))
+    broken.set()
+    r = load(io, (4, 4, 4))
+    assert isinstance(r.error, RuntimeError) and r.cells is None
+    io.submit_save(key, cells)
+    assert not io.flush(timeout_s=WAIT_S)
+    loads, failures = io.poll()
+    assert loads == [] and len(failures) == 1
+    assert failures[0].key == key and isinstance(failures[0].error, RuntimeError)
+    assert io.unsaved_keys() == {key} and io.pending_saves() == frozenset()
+    assert io.on_disk(key) and not io._store.contains(key)
+    r = load(io, key)
+    assert r.source == "memory" and r.cells is cells
+    broken.clear()
+    assert io.retry_failed_saves() == 1
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.unsaved_keys() == frozenset() and io.snapshot(key) is None
+    assert_same(file_cells(io._store, key), cells)
+    # a snapshot the encoder rejects (duplicate voxels) fails in the worker, loudly
+    dup = ChunkCells(np.array([[1, 1, 1], [1, 1, 1]], np.int32), np.array([1, 2], np.int32))
+    io.submit_save(key, dup)
+    assert not io.flush(timeout_s=WAIT_S)
+    _, failures = io.poll()
+    assert [type(f.error) for f in failures] == [ValueError]
+    s = io.stats()
+    assert (s.saves_failed, s.loads_failed, s.saves_completed) == (2, 1, 1)
+    with pytest.raises(UnsavedChunksError, match="duplicate voxel") as info:
+        io.close()
+    assert info.value.keys == {key}
+    assert io.snapshot(key) is dup  # the data is still there for the caller
+    io.close()  # idempotent, does not raise again
+    assert io_threads() == []
+
+
+# ---------------------------------------------------------------- full disk (tmpfs)
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(list(args), capture_output=True, text=True, check=False)
+
+
+@pytest.fixture
+def tiny_fs(tmp_path: Path) -> Iterator[Path]:
+    """A 64 KiB tmpfs mounted inside tmp_path (needs root / CAP_SYS_ADMIN)."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    res = _run("mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt))
+    if res.returncode != 0:
+        text = res.stderr.lower()
+        if "permission" in text or "only root" in text or "not permitted" in text:
+            pytest.skip(
+                "mounting a tmpfs needs CAP_SYS_ADMIN (run as root) to test a full disk: "
+                + res.stderr.strip()
+            )
+        pytest.fail(f"mount tmpfs failed: {res.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        if _run("umount", str(mnt)).returncode != 0:
+            _run("umount", "-l", str(mnt))
+
+
+def _fill_disk(io: ChunkIO, rng: np.random.Generator) -> tuple[Key, ChunkCells, Key, ChunkCells]:
+    small_key, big_key = (0, 0, 0), (1, 0, 0)
+    small = random_cells(rng, small_key, 20)
+    big = random_cells(rng, big_key, 12_000)  # ~ 100 KB encoded, > the 64 KiB disk
+    io.submit_save(small_key, small)
+    io.submit_save(big_key, big)
+    assert not io.flush(timeout_s=WAIT_S)
+    loads, failures = io.poll()
+    assert loads == []
+    assert [f.key for f in failures] == [big_key]
+    assert isinstance(failures[0], SaveFailure) and isinstance(failures[0].error, StorageError)
+    assert "disk full" in str(failures[0].error)
+    assert io.unsaved_keys() == {big_key} and io.pending_saves() == frozenset()
+    assert io.on_disk(big_key) and not io._store.contains(big_key)
+    r = load(io, big_key)
+    assert r.source == "memory" and r.cells is big
+    s = io.stats()
+    assert (s.saves_requested, s.saves_completed, s.saves_failed) == (2, 1, 1)
+    return small_key, small, big_key, big
+
+
+def test_full_disk_close_raises_naming_keys(make_io: Callable[..., ChunkIO], tiny_fs: Path) -> None:
+    io = make_io(tiny_fs / "map")
+    small_key, small, big_key, big = _fill_disk(io, np.random.default_rng(9))
+    with pytest.raises(UnsavedChunksError) as info:
+        io.close()
+    assert isinstance(info.value, StorageError)
+    assert "(1, 0, 0)" in str(info.value) and "disk full" in str(info.value)
+    assert info.value.keys == {big_key}
+    assert io.snapshot(big_key) is big
+    assert io.stats().saves_failed == 2  # close made one more attempt
+    assert io_threads() == []
+    fresh = FileChunkStore(tiny_fs / "map")
+    assert fresh.keys() == {small_key}
+    assert_same(file_cells(fresh, small_key), small)
+
+
+def test_full_disk_retry_after_space_freed(make_io: Callable[..., ChunkIO], tiny_fs: Path) -> None:
+    io = make_io(tiny_fs / "map")
+    _, _, big_key, big = _fill_disk(io, np.random.default_rng(10))
+    res = _run("mount", "-o", "remount,size=1m", str(tiny_fs))
+    assert res.returncode == 0, res.stderr
+    assert io.retry_failed_saves() == 1
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.unsaved_keys() == frozenset() and io.poll() == ([], [])
+    io.close()
+    assert_same(file_cells(FileChunkStore(tiny_fs / "map"), big_key), big)
+
+
+# ---------------------------------------------------------------- close
+
+
+def test_close_drains_queued_saves(make_io: Callable[..., ChunkIO]) -> None:
+    """D1: saves queued at close are written, not dropped."""
+    rng = np.random.default_rng(11)
+    before = set(threading.enumerate())
+    io = make_io(num_save_threads=1)
+    saved = {(i, -i, i % 3): random_cells(rng, (i, -i, i % 3), 200) for i in range(50)}
+    for key, cells in saved.items():
+        io.submit_save(key, cells)
+    io.close()
+    assert set(threading.enumerate()) <= before and io_threads() == []
+    assert io.stats().saves_completed == 50
+    fresh = FileChunkStore(io._store.root)
+    assert fresh.keys() == set(saved)
+    for key, cells in saved.items():
+        assert_same(file_cells(fresh, key), cells)
+
+
+def test_context_manager_and_use_after_close(tmp_path: Path) -> None:
+    cells = ChunkCells(np.array([[0, 0, 0]], np.int32), np.array([1], np.int32))
+    with ChunkIO(FileChunkStore(tmp_path), CS, num_load_threads=4, num_save_threads=2) as io:
+        io.submit_save((0, 0, 0), cells)
+        io.request_load((0, 0, 0), 1.0)
+        io.request_load((5, 5, 5), 1.0)
+    assert io_threads() == []
+    with pytest.raises(RuntimeError, match="closed"):
+        io.submit_save((0, 0, 0), cells)
+    with pytest.raises(RuntimeError, match="closed"):
+        io.set_aside((0, 0, 0), "stale")
+    io.close()
+    loads, _ = io.poll()  # results finished before close are still delivered
+    assert {r.key for r in loads} <= {(0, 0, 0), (5, 5, 5)}
+    assert FileChunkStore(tmp_path).keys() == {(0, 0, 0)}
+
+
+def test_close_timeout_reports_saves_still_running(make_io: Callable[..., ChunkIO]) -> None:
+    io = make_io()
+    store = io._store
+    key: Key = (0, 0, 3)
+    cells = ChunkCells(np.array([[0, 0, 100]], np.int32), np.array([4], np.int32))
+    with store._locked(key):  # the save cannot finish before the timeout
+        io.submit_save(key, cells)
+        with pytest.raises(UnsavedChunksError, match="still being written") as info:
+            io.close(timeout_s=0.0)
+        assert info.value.keys == {key}
+    io._save_pool.shutdown(wait=True)  # the save goes on in the background and lands
+    assert_same(file_cells(store, key), cells)
+    assert io_threads() == []

@@ -1,0 +1,571 @@
+"""The ``rolling-bonxai`` command line: demo, replay, inspect, export and dump-params.
+
+Each command builds its settings, calls the library (:mod:`rolling_bonxai.demo`) and returns
+an exit code; heavy imports happen inside the commands so ``--help`` is instant. Exit codes:
+
+* 0 success; 1 a check failed (revisit mismatch, corrupt chunks found by ``inspect``) or a
+  file could not be written;
+* 2 bad parameters, a bad parameter file or a storage problem (one line saying what to do),
+  and command-line usage errors;
+* 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM after saving every chunk.
+
+Stopping: the first SIGINT or SIGTERM asks the run to stop at the next scan boundary (the map
+is then closed, which saves every dirty chunk); a second one raises ``KeyboardInterrupt`` at
+once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from enum import StrEnum
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.progress import Progress, TaskID
+
+    from rolling_bonxai.demo import RunSummary, ScanReport
+
+__all__ = ["app", "main"]
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+app = typer.Typer(
+    name="rolling-bonxai",
+    help="Rolling, chunked, disk-backed 3D occupancy mapping (a Python port of Rolling-Bonxai).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_show_locals=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _stderr() -> Console:
+    from rich.console import Console
+
+    return Console(stderr=True, soft_wrap=True)
+
+
+def _stdout() -> Console:
+    from rich.console import Console
+
+    return Console(soft_wrap=True)
+
+
+@app.callback()
+def _root(
+    verbose: Annotated[
+        int,
+        typer.Option("--verbose", "-v", count=True, help="More log output (-v info, -vv debug)."),
+    ] = 0,
+) -> None:
+    """Rolling, chunked, disk-backed 3D occupancy mapping (a Python port of Rolling-Bonxai)."""
+    from rich.logging import RichHandler
+
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    handler = RichHandler(console=_stderr(), show_path=False, rich_tracebacks=False)
+    logging.basicConfig(level=level, format="%(name)s: %(message)s", handlers=[handler], force=True)
+
+
+# --------------------------------------------------------------------------------------------
+# errors and signals
+
+
+def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
+    _stderr().print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    return typer.Exit(code)
+
+
+@contextmanager
+def _mapped_errors() -> Iterator[None]:
+    """Turn the library's errors into one-line messages and exit codes."""
+    from rolling_bonxai.errors import RollingBonxaiError
+
+    try:
+        yield
+    except RollingBonxaiError as err:
+        raise _fail(str(err), EXIT_USAGE) from None
+    except ValueError as err:
+        raise _fail(str(err), EXIT_USAGE) from None
+    except OSError as err:
+        where = f" {err.filename}" if err.filename else ""
+        raise _fail(f"cannot access{where}: {err.strerror or err}", EXIT_FAILED) from None
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM handlers: the first one requests a clean stop, a second one interrupts."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        del frame
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def requested(self) -> bool:
+        """Whether a stop was requested."""
+        return self.signum is not None
+
+    @property
+    def exit_code(self) -> int:
+        """128 + signal number (130 for SIGINT, 143 for SIGTERM)."""
+        return 128 + (self.signum if self.signum is not None else int(signal.SIGINT))
+
+
+# --------------------------------------------------------------------------------------------
+# progress and summary rendering
+
+
+class _ProgressBar:
+    """A rich progress bar fed by ``ScanReport`` callbacks (disabled with ``--quiet``)."""
+
+    def __init__(self, console: Console, enabled: bool) -> None:
+        self._console = console
+        self._enabled = enabled
+        self._progress: Progress | None = None
+        self._task: TaskID | None = None
+
+    def __enter__(self) -> _ProgressBar:
+        if self._enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._progress = Progress(
+                TextColumn("[bold]scans"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[distance]}"),
+                TextColumn("{task.fields[rate]}"),
+                TextColumn("{task.fields[chunks]}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=self._console,
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task(
+                "scans", total=None, distance="", rate="", chunks=""
+            )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(None, None, None)
+
+    def update(self, report: ScanReport) -> None:
+        if self._progress is None or self._task is None:
+            return
+        self._progress.update(
+            self._task,
+            completed=report.scan,
+            total=report.total_scans,
+            distance=f"{report.distance_m:,.0f}/{report.total_distance_m:,.0f} m",
+            rate=f"{report.points_per_s / 1e3:,.0f} kpts/s",
+            chunks=f"{report.active_chunks} chunks active",
+        )
+
+
+def _mb(n_bytes: int) -> str:
+    return f"{n_bytes / 1e6:,.1f} MB"
+
+
+def _summary_rows(s: RunSummary) -> list[tuple[str, str]]:
+    return [
+        ("scans", f"{s.scans:,}"),
+        ("distance", f"{s.distance_m:,.1f} m"),
+        ("points", f"{s.points:,}"),
+        ("points/s (insert)", f"{s.points_per_s:,.0f}"),
+        ("insert time mean / worst", f"{s.mean_insert_ms:.1f} / {s.worst_insert_ms:.1f} ms"),
+        ("mapping wall time", f"{s.wall_s:,.1f} s"),
+        ("chunks saved / loaded", f"{s.chunks_saved:,} / {s.chunks_loaded:,}"),
+        ("chunks on disk", f"{s.chunks_on_disk:,}"),
+        ("written / read", f"{_mb(s.bytes_written)} / {_mb(s.bytes_read)}"),
+        ("save / load throughput", f"{s.save_mb_per_s:,.1f} / {s.load_mb_per_s:,.1f} MB/s"),
+        ("peak RSS", _mb(s.peak_rss_bytes)),
+        ("map memory (last / peak)", f"{_mb(s.map_memory_bytes)} / {_mb(s.peak_map_memory_bytes)}"),
+        ("dropped points", f"{s.dropped_points:,}"),
+        ("corrupt chunk files", f"{s.corrupt_chunks:,} ({s.quarantined_files} quarantined)"),
+        ("failed saves", f"{s.failed_saves:,}"),
+    ]
+
+
+def _print_summary(console: Console, title: str, summary: RunSummary) -> None:
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column("figure", style="bold")
+    table.add_column("value", justify="right")
+    for name, value in _summary_rows(summary):
+        table.add_row(name, value)
+    console.print(table)
+
+
+def _interrupted_message(console: Console, summary: RunSummary, code: int) -> None:
+    name = "SIGTERM" if code == 128 + int(signal.SIGTERM) else "SIGINT"
+    console.print(
+        f"stopped by {name} after {summary.scans} scans: {summary.chunks_saved} chunk saves, "
+        f"{summary.chunks_on_disk} chunks on disk in {summary.store or '(no store)'}",
+        highlight=False,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# commands
+
+
+@app.command()
+def demo(
+    out: Annotated[
+        Path, typer.Option(help="Output folder; the chunk store is <out>/chunks (wiped first).")
+    ] = Path("rolling_bonxai_demo"),
+    resolution: Annotated[float, typer.Option(help="Voxel edge length, metres.", min=0.001)] = 0.1,
+    chunk_size: Annotated[
+        float, typer.Option(help="Chunk edge length, metres (a whole number of voxels).")
+    ] = 8.0,
+    radius: Annotated[
+        int, typer.Option(help="Neighbourhood radius kept in memory, chunks.", min=0)
+    ] = 2,
+    rows: Annotated[int, typer.Option(help="Lidar beams (vertical).", min=1)] = 16,
+    cols: Annotated[int, typer.Option(help="Lidar azimuth steps per revolution.", min=1)] = 512,
+    max_range: Annotated[float, typer.Option(help="Lidar range, metres.", min=0.1)] = 30.0,
+    step: Annotated[float, typer.Option(help="Distance between scans, metres.", min=0.01)] = 1.5,
+    lap: Annotated[
+        float, typer.Option(help="Minimum lap of the city loop, metres (+100 m overlap).")
+    ] = 1000.0,
+    distance: Annotated[
+        float | None, typer.Option(help="Stop after this distance, metres (default: whole path).")
+    ] = None,
+    scans: Annotated[
+        int | None, typer.Option(help="Stop after this many scans (default: whole path).", min=1)
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the simulated city.")] = 0,
+    save_threads: Annotated[int, typer.Option(help="Chunk save workers.", min=1)] = 2,
+    load_threads: Annotated[int, typer.Option(help="Chunk load workers.", min=1)] = 2,
+    pictures: Annotated[
+        bool, typer.Option(help="Write map.png and memory.png (needs rolling-bonxai[plot]).")
+    ] = True,
+    revisit_check: Annotated[
+        bool, typer.Option(help="Reload the saved map and compare the start area.")
+    ] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Fly a simulated lidar 1.3 km through a city, saving chunks to disk; then check a revisit.
+
+    Needs no data and no ROS. Writes <out>/chunks (the map), summary.json, touched_chunks.txt,
+    map.png and memory.png. Ctrl-C or SIGTERM stops cleanly after saving every chunk (exit
+    130 / 143). Exits 1 if the reloaded start area differs from what the run mapped.
+    """
+    from rolling_bonxai.demo import DemoConfig, run_demo
+
+    err, console = _stderr(), _stdout()
+    with _mapped_errors():
+        config = DemoConfig(
+            out_dir=out,
+            resolution_m=resolution,
+            chunk_size_m=chunk_size,
+            radius=radius,
+            rows=rows,
+            cols=cols,
+            max_range_m=max_range,
+            step_m=step,
+            lap_m=lap,
+            distance_m=distance,
+            max_scans=scans,
+            seed=seed,
+            save_threads=save_threads,
+            load_threads=load_threads,
+            pictures=pictures,
+            revisit_check=revisit_check,
+        )
+        with _StopSignals() as stop:
+            try:
+                with _ProgressBar(err, enabled=not quiet) as bar:
+                    result = run_demo(
+                        config,
+                        on_scan=bar.update,
+                        notify=lambda msg: err.print(msg, highlight=False),
+                        should_stop=stop.requested,
+                    )
+            except KeyboardInterrupt:
+                err.print("interrupted twice: stopped without waiting", highlight=False)
+                raise typer.Exit(stop.exit_code) from None
+    summary = result.summary
+    if summary.interrupted:
+        _interrupted_message(console, summary, stop.exit_code)
+        raise typer.Exit(stop.exit_code)
+    _print_summary(console, "rolling-bonxai demo", summary)
+    for note in result.notes:
+        console.print(note, highlight=False)
+    for picture in result.pictures:
+        console.print(f"wrote {picture}", highlight=False)
+    console.print(f"wrote {result.summary_path}", highlight=False)
+    revisit = result.revisit
+    if revisit is not None:
+        console.print(
+            f"revisit check: {revisit.occupied_identical} of {revisit.occupied_expected} voxels "
+            f"identical ({revisit.cells_identical} of {revisit.cells_expected} cells with equal "
+            f"log-odds, {len(revisit.chunks)} chunks reloaded in {revisit.wait_s:.2f} s)",
+            highlight=False,
+        )
+        if not revisit.passed:
+            raise _fail(
+                "revisit check failed: the reloaded map differs from what was saved "
+                f"({revisit.occupied_extra} extra occupied voxels, "
+                f"{revisit.cells_extra} extra cells); see {result.summary_path}",
+                EXIT_FAILED,
+            )
+
+
+class PoseFile(StrEnum):
+    """Which KITTI pose file of a dataset folder to use."""
+
+    optimized = "optimized"
+    odom = "odom"
+
+
+@app.command()
+def replay(
+    folder: Annotated[
+        Path,
+        typer.Argument(
+            help="Dataset folder holding Scans/*.pcd and <poses>_poses.txt.", exists=True
+        ),
+    ],
+    params: Annotated[
+        Path | None,
+        typer.Option(help="ROS 2 parameters YAML (see dump-params); default: the defaults."),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Chunk store folder; sets rolling.storage.full_save_folder_path and turns "
+            "rolling.asyncio.enable_io on."
+        ),
+    ] = None,
+    poses: Annotated[
+        PoseFile, typer.Option(help="Pose file: optimized or odom.")
+    ] = PoseFile.optimized,
+    sensor_in_body: Annotated[
+        tuple[float, float, float],
+        typer.Option(help="Sensor origin in the body frame, metres (x y z)."),
+    ] = (0.0, 0.0, 0.0),
+    max_range: Annotated[
+        float | None, typer.Option(help="Mapping range, metres (default: sensor_model.max_range).")
+    ] = None,
+    scans: Annotated[int | None, typer.Option(help="Map only the first N scans.", min=1)] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Map a folder of PCD keyframe scans with KITTI poses (e.g. the HKU Livox Avia sets).
+
+    Points are transformed to the world frame by their pose; the sensor origin is the pose
+    applied to --sensor-in-body. Ctrl-C or SIGTERM stops cleanly after saving every chunk
+    (exit 130 / 143).
+    """
+    from rolling_bonxai.config import RollingParams, load_params
+    from rolling_bonxai.demo import ReplayConfig, run_replay
+
+    err, console = _stderr(), _stdout()
+    with _mapped_errors():
+        rolling_params = load_params(params) if params is not None else RollingParams()
+        if out is not None:
+            rolling_params = rolling_params.with_overrides(
+                **{
+                    "rolling.storage.full_save_folder_path": str(out),
+                    "rolling.asyncio.enable_io": True,
+                }
+            )
+        config = ReplayConfig(
+            folder=folder,
+            params=rolling_params,
+            poses=poses.value,
+            sensor_in_body_m=sensor_in_body,
+            max_scans=scans,
+            max_range_m=max_range,
+        )
+        with _StopSignals() as stop:
+            try:
+                with _ProgressBar(err, enabled=not quiet) as bar:
+                    summary = run_replay(
+                        config,
+                        on_scan=bar.update,
+                        notify=lambda msg: err.print(msg, highlight=False),
+                        should_stop=stop.requested,
+                    )
+            except KeyboardInterrupt:
+                err.print("interrupted twice: stopped without waiting", highlight=False)
+                raise typer.Exit(stop.exit_code) from None
+    if summary.interrupted:
+        _interrupted_message(console, summary, stop.exit_code)
+        raise typer.Exit(stop.exit_code)
+    _print_summary(console, f"rolling-bonxai replay of {folder}", summary)
+
+
+def _threshold_logodds(probability: float) -> int:
+    from rolling_bonxai.grid import logodds
+
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"--threshold must lie strictly between 0 and 1, got {probability}")
+    return int(logodds(probability))
+
+
+@app.command()
+def inspect(
+    folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print JSON (with per-chunk entries).")
+    ] = False,
+    per_chunk: Annotated[bool, typer.Option(help="Also list every chunk in the table.")] = False,
+    threshold: Annotated[
+        float, typer.Option(help="Occupancy threshold as a probability (0.5 = log-odds 0).")
+    ] = 0.5,
+) -> None:
+    """Check a chunk folder without changing it: chunks, cells, sizes, resolution, integrity.
+
+    Integrity per chunk: "ok" (size and CRC32 match the .timestamp), "no integrity keys"
+    (e.g. written by C++ Rolling-Bonxai) or "corrupt". Lists quarantined files. Exits 1 if
+    any chunk is corrupt.
+    """
+    from rich.table import Table
+
+    from rolling_bonxai.demo import inspect_chunks
+
+    console = _stdout()
+    with _mapped_errors():
+        report = inspect_chunks(folder, _threshold_logodds(threshold))
+    doc = report.to_json()
+    if as_json:
+        sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+    else:
+        table = Table(title=f"chunk folder {folder}", show_header=False, title_justify="left")
+        table.add_column("figure", style="bold")
+        table.add_column("value", justify="right")
+        integrity = doc["integrity"]
+        res = ", ".join(f"{r:g} m" for r in report.resolutions) or "-"
+        for name, value in (
+            ("chunks on disk", f"{doc['chunks_on_disk']:,}"),
+            ("cells", f"{doc['cells']:,}"),
+            ("occupied", f"{doc['occupied']:,}"),
+            ("file sizes", _mb(doc["file_bytes"])),
+            ("resolution", res),
+            ("checksum ok", f"{integrity['ok']:,}"),
+            ("no integrity keys", f"{integrity['no_integrity_keys']:,}"),
+            ("corrupt", f"{integrity['corrupt']:,}"),
+            ("quarantined files", f"{len(report.quarantined):,}"),
+        ):
+            table.add_row(name, value)
+        console.print(table)
+        if per_chunk:
+            chunks = Table(title="chunks", title_justify="left")
+            for column in ("key", "bytes", "cells", "occupied", "resolution", "integrity"):
+                chunks.add_column(
+                    column, justify="left" if column in ("key", "integrity") else "right"
+                )
+            for c in report.chunks:
+                chunks.add_row(
+                    "_".join(map(str, c.key)),
+                    f"{c.file_bytes:,}",
+                    f"{c.cells:,}",
+                    f"{c.occupied:,}",
+                    f"{c.resolution_m:g}",
+                    c.integrity,
+                )
+            console.print(chunks)
+        for bad in report.corrupt:
+            console.print(
+                f"corrupt: {'_'.join(map(str, bad.key))}: {bad.integrity}", highlight=False
+            )
+        for path in report.quarantined:
+            console.print(f"quarantined: {path}", highlight=False)
+    if report.corrupt:
+        raise typer.Exit(EXIT_FAILED)
+
+
+@app.command()
+def export(
+    folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
+    out: Annotated[Path, typer.Option(help="PLY file to write.")] = Path("map.ply"),
+    binary: Annotated[
+        bool, typer.Option("--binary/--ascii", help="binary_little_endian or ascii PLY.")
+    ] = True,
+    threshold: Annotated[
+        float, typer.Option(help="Occupancy threshold as a probability (0.5 = log-odds 0).")
+    ] = 0.5,
+) -> None:
+    """Write the occupied voxels of a chunk folder as a PLY point cloud (voxel centres, metres).
+
+    Open the file in any point cloud viewer (CloudCompare, MeshLab, Open3D). Unreadable chunk
+    files are skipped with a warning.
+    """
+    from rolling_bonxai.demo import export_ply
+
+    console = _stdout()
+    with _mapped_errors():
+        count, skipped = export_ply(
+            folder, out, binary=binary, threshold_logodds=_threshold_logodds(threshold)
+        )
+    note = f" ({skipped} unreadable chunk files skipped)" if skipped else ""
+    console.print(f"wrote {count:,} occupied voxel centres to {out}{note}", highlight=False)
+
+
+@app.command("dump-params")
+def dump_params_command(
+    out: Annotated[
+        Path | None, typer.Option(help="Write to this file instead of standard output.")
+    ] = None,
+) -> None:
+    """Print the default parameters as a ROS 2 parameters YAML file (what --params reads)."""
+    from rolling_bonxai.config import dump_params
+
+    text = dump_params()
+    if out is None:
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+        return
+    with _mapped_errors():
+        out.write_text(text, encoding="utf-8")
+    _stderr().print(f"wrote {out}", highlight=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI and return its exit code (the ``rolling-bonxai`` console script).
+
+    Args:
+        argv: Arguments without the program name (default: ``sys.argv[1:]``).
+    """
+    try:
+        app(args=argv, prog_name="rolling-bonxai")
+    except SystemExit as exc:
+        code = exc.code
+        if code is None:
+            return EXIT_OK
+        return code if isinstance(code, int) else EXIT_FAILED
+    return EXIT_OK

@@ -224,12 +224,19 @@ def test_priority_order_folding_and_cancel(make_io: Callable[..., ChunkIO]) -> N
 
 
 def test_close_cancels_queued_loads(make_io: Callable[..., ChunkIO]) -> None:
-    io = make_io(num_load_threads=1)
+    started = threading.Event()
+
+    def clock() -> int:  # called by the worker right before it reads a chunk
+        started.set()
+        return time.time_ns()
+
+    io = make_io(num_load_threads=1, clock_ns=clock)
     store = io._store
     gate: Key = (0, 0, 0)
     store.write(gate, encode_cells(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), RES), 1)
     with store._locked(gate):
         io.request_load(gate, 10.0)
+        assert started.wait(WAIT_S)  # the gate load is running (blocked on the lock)
         for i in range(1, 6):
             io.request_load((i, 0, 0), 1.0)
         closer = threading.Thread(target=io.close)

@@ -722,3 +722,213 @@ def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
         out[step, 1] = y
         out[step, 2] = z
     return n_steps
+
+
+@njit(cache=True, nogil=True)
+def take_box_ordered(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    out_voxels: np.ndarray,
+    out_logodds: np.ndarray,
+    remove: bool,
+) -> Int:
+    """Collect (and optionally delete) the cells in the voxel box [lo, hi) in Bonxai file order.
+
+    Blocks are found through the hash table (cost ~ blocks in the box, not in the grid).
+    Order: 32^3 roots lexicographically by (x, y, z), then inner index ascending, then
+    leaf index ascending, which is the order the Bonxai writer emits.
+
+    Args:
+        lo, hi: (3,) int64 half-open voxel box.
+        out_voxels: (K, 3) int32, K >= number of cells in the box.
+        out_logodds: (K,) int32.
+        remove: delete the collected cells and drop blocks left empty.
+
+    Returns:
+        The number of cells written.
+    """
+    count = 0
+    r_lo0, r_lo1, r_lo2 = lo[0] >> 5, lo[1] >> 5, lo[2] >> 5
+    r_hi0, r_hi1, r_hi2 = (hi[0] - 1) >> 5, (hi[1] - 1) >> 5, (hi[2] - 1) >> 5
+    n_remove = 0
+    empty = np.zeros(64, dtype=np.int64)
+    for rx in range(r_lo0, r_hi0 + 1):
+        for ry in range(r_lo1, r_hi1 + 1):
+            for rz in range(r_lo2, r_hi2 + 1):
+                n_remove = 0
+                for inner in range(64):
+                    bx = rx * 4 + (inner & 3)
+                    by = ry * 4 + ((inner >> 2) & 3)
+                    bz = rz * 4 + (inner >> 4)
+                    x0, y0, z0 = bx << 3, by << 3, bz << 3
+                    if x0 + 8 <= lo[0] or x0 >= hi[0] or y0 + 8 <= lo[1] or y0 >= hi[1]:
+                        continue
+                    if z0 + 8 <= lo[2] or z0 >= hi[2]:
+                        continue
+                    b = _find_block(table, block_coords, bx, by, bz)
+                    if b < 0:
+                        continue
+                    inside = (
+                        x0 >= lo[0] and x0 + 8 <= hi[0] and y0 >= lo[1] and y0 + 8 <= hi[1]
+                    ) and (z0 >= lo[2] and z0 + 8 <= hi[2])
+                    any_left = False
+                    removed = 0
+                    for w in range(MASK_WORDS):
+                        word = mask[b, w]
+                        if word == 0:
+                            continue
+                        keep = np.uint64(0)
+                        while word:
+                            k = _lowest_bit_index(word)
+                            bit = np.uint64(1) << np.uint64(k)
+                            word ^= bit
+                            ci = w * 64 + k
+                            x = x0 + (ci & 7)
+                            y = y0 + ((ci >> 3) & 7)
+                            z = z0 + (ci >> 6)
+                            if not inside and not _in_box(x, y, z, lo, hi):
+                                keep |= bit
+                                continue
+                            out_voxels[count, 0] = x
+                            out_voxels[count, 1] = y
+                            out_voxels[count, 2] = z
+                            out_logodds[count] = logodds[b, ci]
+                            count += 1
+                            removed += 1
+                        if remove:
+                            mask[b, w] = keep
+                        if keep:
+                            any_left = True
+                    if remove:
+                        meta[META_CELLS] -= removed
+                        if not any_left:
+                            empty[n_remove] = b
+                            n_remove += 1
+                if remove and n_remove:
+                    # Blocks of one root; remove the highest index first (see clear_box).
+                    order = np.sort(empty[:n_remove])
+                    for j in range(n_remove - 1, -1, -1):
+                        _remove_block(
+                            table, block_coords, logodds, mask, touched, touched_scan, meta,
+                            order[j],
+                        )  # fmt: skip
+    return count
+
+
+@njit(cache=True, nogil=True)
+def bonxai_layout(voxels: np.ndarray) -> tuple[Int, Int, bool]:
+    """Count roots and leaves of cells in Bonxai file order (see ``take_box_ordered``).
+
+    Returns:
+        (roots, leaves, in_order); in_order is False if the cells are out of file order or
+        repeat a voxel (the counts are then meaningless).
+    """
+    n = voxels.shape[0]
+    roots = 0
+    leaves = 0
+    prev_r0 = prev_r1 = prev_r2 = np.int64(0)
+    prev_inner = np.int64(-1)
+    prev_leaf = np.int64(-1)
+    for i in range(n):
+        x, y, z = np.int64(voxels[i, 0]), np.int64(voxels[i, 1]), np.int64(voxels[i, 2])
+        r0, r1, r2 = x >> 5, y >> 5, z >> 5
+        inner = ((x >> 3) & 3) | (((y >> 3) & 3) << 2) | (((z >> 3) & 3) << 4)
+        leaf = (x & 7) | ((y & 7) << 3) | ((z & 7) << 6)
+        if i == 0 or r0 != prev_r0 or r1 != prev_r1 or r2 != prev_r2:
+            if i > 0 and (r0, r1, r2) < (prev_r0, prev_r1, prev_r2):
+                return roots, leaves, False
+            roots += 1
+            leaves += 1
+        elif inner != prev_inner:
+            if inner < prev_inner:
+                return roots, leaves, False
+            leaves += 1
+        elif leaf <= prev_leaf:
+            return roots, leaves, False
+        prev_r0, prev_r1, prev_r2 = r0, r1, r2
+        prev_inner = inner
+        prev_leaf = leaf
+    return roots, leaves, True
+
+
+@njit(cache=True, nogil=True)
+def bonxai_pack(
+    voxels: np.ndarray, logodds: np.ndarray, update_ids: np.ndarray, out: np.ndarray
+) -> Int:
+    """Write the Bonxai body (root count, roots, masks, cells) of in-order cells into ``out``.
+
+    ``out`` is a uint8 buffer of exactly the body size; returns the bytes written.
+    """
+    n = voxels.shape[0]
+    pos = 4
+    roots = 0
+    i = 0
+    while i < n:
+        r0 = np.int64(voxels[i, 0]) >> 5
+        r1 = np.int64(voxels[i, 1]) >> 5
+        r2 = np.int64(voxels[i, 2]) >> 5
+        j = i
+        inner_mask = np.uint64(0)
+        while (
+            j < n
+            and (np.int64(voxels[j, 0]) >> 5) == r0
+            and (np.int64(voxels[j, 1]) >> 5) == r1
+            and (np.int64(voxels[j, 2]) >> 5) == r2
+        ):
+            x, y, z = np.int64(voxels[j, 0]), np.int64(voxels[j, 1]), np.int64(voxels[j, 2])
+            inner = ((x >> 3) & 3) | (((y >> 3) & 3) << 2) | (((z >> 3) & 3) << 4)
+            inner_mask |= np.uint64(1) << np.uint64(inner)
+            j += 1
+        _put_i32(out, pos, r0 << 5)
+        _put_i32(out, pos + 4, r1 << 5)
+        _put_i32(out, pos + 8, r2 << 5)
+        _put_u64(out, pos + 12, inner_mask)
+        pos += 20
+        roots += 1
+        # Leaves of this root, each: 8 mask words then its cells.
+        a = i
+        while a < j:
+            x, y, z = np.int64(voxels[a, 0]), np.int64(voxels[a, 1]), np.int64(voxels[a, 2])
+            inner = ((x >> 3) & 3) | (((y >> 3) & 3) << 2) | (((z >> 3) & 3) << 4)
+            e = a
+            leaf_words = np.zeros(MASK_WORDS, dtype=np.uint64)
+            while e < j:
+                x, y, z = np.int64(voxels[e, 0]), np.int64(voxels[e, 1]), np.int64(voxels[e, 2])
+                if (((x >> 3) & 3) | (((y >> 3) & 3) << 2) | (((z >> 3) & 3) << 4)) != inner:
+                    break
+                leaf = (x & 7) | ((y & 7) << 3) | ((z & 7) << 6)
+                leaf_words[leaf >> 6] |= np.uint64(1) << np.uint64(leaf & 63)
+                e += 1
+            for w in range(MASK_WORDS):
+                _put_u64(out, pos, leaf_words[w])
+                pos += 8
+            for c in range(a, e):
+                _put_i32(out, pos, update_ids[c])
+                _put_i32(out, pos + 4, logodds[c])
+                pos += 8
+            a = e
+        i = j
+    _put_i32(out, 0, roots)
+    return pos
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_i32(out: np.ndarray, pos: Int, value: Int) -> None:
+    v = np.int64(value) & 0xFFFFFFFF
+    out[pos] = v & 0xFF
+    out[pos + 1] = (v >> 8) & 0xFF
+    out[pos + 2] = (v >> 16) & 0xFF
+    out[pos + 3] = (v >> 24) & 0xFF
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_u64(out: np.ndarray, pos: Int, value: np.uint64) -> None:
+    for b in range(8):
+        out[pos + b] = (value >> np.uint64(8 * b)) & np.uint64(0xFF)

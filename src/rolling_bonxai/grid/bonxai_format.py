@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.errors import ChunkFormatError
+from rolling_bonxai.grid import _kernels
 
 __all__ = [
     "CELL_DTYPE",
@@ -165,74 +166,36 @@ def encode_cells(
     if k == 0:
         return header + b"\x00\x00\x00\x00"
 
+    roots, leaves, in_order = _kernels.bonxai_layout(vox)
+    if not in_order:
+        order = _file_order(vox)
+        vox, lo, ids = vox[order], lo[order], ids[order]
+        roots, leaves, in_order = _kernels.bonxai_layout(vox)
+        if not in_order:
+            raise ValueError(f"duplicate voxel {_first_duplicate(vox)} in voxels")
+    body = np.zeros(
+        4 + _ROOT_HEAD_BYTES * roots + _LEAF_HEAD_BYTES * leaves + _CELL_BYTES * k, np.uint8
+    )
+    _kernels.bonxai_pack(vox, lo, ids, body)
+    return header + body.tobytes()
+
+
+def _file_order(vox: NDArray[np.int32]) -> NDArray[np.intp]:
+    """Permutation putting cells in Bonxai file order: root (x, y, z), inner, leaf index."""
     v = vox.astype(np.int64)
-    root = v & ~np.int64(_ROOT_ALIGN_MASK)
+    root = v >> (INNER_BITS + LEAF_BITS)
     ii = (v >> LEAF_BITS) & _INNER_MASK
     inner = ii[:, 0] | (ii[:, 1] << INNER_BITS) | (ii[:, 2] << (2 * INNER_BITS))
     ll = v & _LEAF_MASK
     leaf = ll[:, 0] | (ll[:, 1] << LEAF_BITS) | (ll[:, 2] << (2 * LEAF_BITS))
-    order = np.lexsort((leaf, inner, root[:, 2], root[:, 1], root[:, 0]))
-    root, inner, leaf = root[order], inner[order], leaf[order]
-
-    new_root = np.ones(k, dtype=bool)
-    new_root[1:] = np.any(root[1:] != root[:-1], axis=1)
-    new_leaf = new_root.copy()
-    new_leaf[1:] |= inner[1:] != inner[:-1]
-    dup = np.zeros(k, dtype=bool)
-    dup[1:] = ~new_leaf[1:] & (leaf[1:] == leaf[:-1])
-    if dup.any():
-        first = vox[order[int(np.flatnonzero(dup)[0])]]
-        raise ValueError(f"duplicate voxel {tuple(int(c) for c in first)} in voxels")
-
-    root_id = np.cumsum(new_root) - 1  # (K,) root of each sorted cell
-    leaf_id = np.cumsum(new_leaf) - 1  # (K,) leaf group of each sorted cell
-    leaf_first = np.flatnonzero(new_leaf)  # (G,) first sorted cell of each leaf
-    root_first = np.flatnonzero(new_root)  # (R,) first sorted cell of each root
-    n_roots, n_leaves = root_first.size, leaf_first.size
-    root_first_leaf = leaf_id[root_first]  # (R,) first leaf group of each root
-
-    # Byte offsets in the body (after the header); every item is preceded by the root
-    # heads, leaf heads and cells that come before it in sorted order.
-    cell_off = 4 + _ROOT_HEAD_BYTES * (root_id + 1) + _LEAF_HEAD_BYTES * (leaf_id + 1)
-    cell_off += _CELL_BYTES * np.arange(k, dtype=np.int64)
-    leaf_root = root_id[leaf_first]
-    leaf_off = 4 + _ROOT_HEAD_BYTES * (leaf_root + 1)
-    leaf_off += _LEAF_HEAD_BYTES * np.arange(n_leaves, dtype=np.int64) + _CELL_BYTES * leaf_first
-    root_off = 4 + _ROOT_HEAD_BYTES * np.arange(n_roots, dtype=np.int64)
-    root_off += _LEAF_HEAD_BYTES * root_first_leaf + _CELL_BYTES * root_first
-    total = 4 + _ROOT_HEAD_BYTES * n_roots + _LEAF_HEAD_BYTES * n_leaves + _CELL_BYTES * k
-
-    one = np.uint64(1)
-    # Inner masks: one bit per leaf group, OR-ed per root.
-    inner_bits = one << inner[leaf_first].astype(np.uint64)
-    inner_words = np.bitwise_or.reduceat(inner_bits, root_first_leaf)
-    # Leaf masks: (G, 8) words; OR bits of cells sharing (leaf group, word).
-    word_key = leaf_id * _LEAF_WORDS + (leaf >> 6)
-    new_word = np.ones(k, dtype=bool)
-    new_word[1:] = word_key[1:] != word_key[:-1]
-    word_first = np.flatnonzero(new_word)
-    leaf_words = np.zeros(n_leaves * _LEAF_WORDS, dtype="<u8")
-    leaf_words[word_key[word_first]] = np.bitwise_or.reduceat(
-        one << (leaf & 63).astype(np.uint64), word_first
-    )
-
-    body = np.zeros(total, dtype=np.uint8)
-    body[:4] = np.frombuffer(n_roots.to_bytes(4, "little"), dtype=np.uint8)
-    root_head = np.zeros(n_roots, dtype=[("key", "<i4", (3,)), ("inner", "<u8")])
-    root_head["key"] = root[root_first]
-    root_head["inner"] = inner_words
-    _scatter(body, root_off, root_head.view(np.uint8).reshape(n_roots, _ROOT_HEAD_BYTES))
-    _scatter(body, leaf_off, leaf_words.view(np.uint8).reshape(n_leaves, _LEAF_HEAD_BYTES))
-    cells = np.zeros(k, dtype=CELL_DTYPE)
-    cells["update_id"] = ids[order]
-    cells["logodds"] = lo[order]
-    _scatter(body, cell_off, cells.view(np.uint8).reshape(k, _CELL_BYTES))
-    return header + body.tobytes()
+    within = (inner << (3 * LEAF_BITS)) | leaf
+    order: NDArray[np.intp] = np.lexsort((within, root[:, 2], root[:, 1], root[:, 0]))
+    return order
 
 
-def _scatter(body: NDArray[np.uint8], offsets: NDArray[np.int64], rows: NDArray[np.uint8]) -> None:
-    """Write each (W,) uint8 row of ``rows`` (N, W) at ``body[offsets[i]:offsets[i] + W]``."""
-    body[offsets[:, None] + np.arange(rows.shape[1], dtype=np.int64)] = rows
+def _first_duplicate(sorted_vox: NDArray[np.int32]) -> tuple[int, ...]:
+    same = np.all(sorted_vox[1:] == sorted_vox[:-1], axis=1)
+    return tuple(int(c) for c in sorted_vox[int(np.flatnonzero(same)[0])])
 
 
 def _fail(source: str, offset: int, message: str) -> ChunkFormatError:

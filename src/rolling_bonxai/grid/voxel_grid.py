@@ -40,6 +40,8 @@ class VoxelGrid:
         "_meta",
         "_scan_blocks",
         "_table",
+        "_take_values",
+        "_take_voxels",
         "_touched",
         "_touched_scan",
     )
@@ -55,6 +57,9 @@ class VoxelGrid:
         self._scan_blocks = np.zeros(capacity, dtype=np.int32)
         self._table = np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32)
         self._meta = np.zeros(2, dtype=np.int64)
+        # Reused output buffers of ``take_box`` (grown on demand, results are copied out).
+        self._take_voxels = np.zeros((0, 3), dtype=np.int32)
+        self._take_values = np.zeros(0, dtype=np.int32)
 
     # ----------------------------------------------------------------- size and memory
     @property
@@ -204,6 +209,37 @@ class VoxelGrid:
         return int(
             k.clear_box(*self.kernel_arrays, np.asarray(lo, np.int64), np.asarray(hi, np.int64))
         )
+
+    def take_box(
+        self, lo: NDArray[np.int64], hi: NDArray[np.int64], *, remove: bool
+    ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        """Cells in the voxel box [lo, hi), in Bonxai file order; optionally delete them.
+
+        Cost grows with the blocks of the box (hash lookups), not with the whole grid.
+
+        Returns:
+            (K, 3) int32 voxels and (K,) int32 log-odds.
+        """
+        box_lo = np.asarray(lo, dtype=np.int64)
+        box_hi = np.asarray(hi, dtype=np.int64)
+        volume = int(np.prod(np.maximum(box_hi - box_lo, 0)))
+        bound = min(volume, self.cell_count)
+        if bound > self._take_voxels.shape[0]:
+            self._take_voxels = np.zeros((bound, 3), dtype=np.int32)
+            self._take_values = np.zeros(bound, dtype=np.int32)
+        count = 0
+        if bound:
+            count = int(
+                k.take_box_ordered(
+                    *self.kernel_arrays,
+                    box_lo,
+                    box_hi,
+                    self._take_voxels,
+                    self._take_values,
+                    remove,
+                )
+            )
+        return self._take_voxels[:count].copy(), self._take_values[:count].copy()
 
     def clear(self) -> None:
         """Delete every cell (keeps the capacity)."""

@@ -1,0 +1,624 @@
+"""``RollingOccupancyMap``: keep the chunks near the robot in memory, the rest on disk.
+
+One in-memory ``OccupancyMap`` holds the cells of every *active* chunk; the chunk
+partition (``ChunkCoordinateSystem``) says which voxel belongs to which chunk, and the
+update kernel skips voxels of inactive chunks. Leaving a chunk means taking its cells out
+of the grid (and handing them to ``ChunkIO`` to save if they changed); returning means
+reading them back and putting them in. This class is the only writer of the grid: the
+I/O workers only turn bytes into cells and back, and their results are merged at the
+start of each insert.
+
+An insert reads like the algorithm:
+
+1. merge finished loads (and note failed saves),
+2. let the transition manager decide whether the reference chunk moved,
+3. if it did, request loads / create fresh chunks / evict what the policy no longer wants,
+4. integrate the scan into every active chunk (hits win across chunk borders too).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rolling_bonxai.chunk_io import ChunkCells, ChunkIO, IOStats, LoadResult
+from rolling_bonxai.chunks import (
+    ChunkCoordinateSystem,
+    ChunkTimestamp,
+    LoadingPolicy,
+    PlanarNeighborhoodPolicy,
+    PolicyContext,
+    TransitionManager,
+    TransitionState,
+    make_policy,
+    wanted_chunks,
+)
+from rolling_bonxai.config import RollingParams
+from rolling_bonxai.errors import ChunkFormatError
+from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
+from rolling_bonxai.grid.occupancy import summarize_cells
+from rolling_bonxai.storage.filesystem import FileChunkStore
+from rolling_bonxai.types import ChunkKey
+
+__all__ = ["RollingOccupancyMap", "RollingStats", "UpdateStats"]
+
+log = logging.getLogger(__name__)
+
+_REFERENCE_PRIORITY = 2.0  # the robot's own chunk loads before everything else
+_MAX_SEARCH_RADIUS = 16
+_MAINTENANCE_SHARE = 0.15  # eviction work per scan, as a share of the scan's own update time
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateStats:
+    """What one ``insert_point_cloud`` did.
+
+    Attributes:
+        points_in: rows of the input cloud.
+        points_nonfinite: rows dropped for NaN/Inf coordinates.
+        points_outside_z: rows dropped by the occupancy_min_z / occupancy_max_z filter.
+        dropped_points: endpoints in chunks that were not active (their rays still count).
+        changed_cells: cells created or changed.
+        transition: the reference chunk moved (or this was the first cloud).
+        chunks_loaded: chunks merged from finished loads before this update.
+        chunks_created: fresh empty chunks created (not on disk, stale or unreadable).
+        chunks_evicted: chunks taken out of memory.
+        loads_requested: chunk loads queued.
+        duration_s: wall time of the call, seconds.
+    """
+
+    points_in: int
+    points_nonfinite: int
+    points_outside_z: int
+    dropped_points: int
+    changed_cells: int
+    transition: bool
+    chunks_loaded: int
+    chunks_created: int
+    chunks_evicted: int
+    loads_requested: int
+    duration_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class RollingStats:
+    """Aggregated state of the rolling map (``stats(full=True)`` adds cell classes)."""
+
+    active_chunks: int
+    dirty_chunks: int
+    clean_chunks: int
+    pending_loads: int
+    evicting_chunks: int
+    pending_saves: int
+    unsaved_chunks: int
+    dropped_points: int
+    corrupt_chunks: int
+    failed_saves: int
+    chunks_saved: int
+    chunks_loaded: int
+    transition_state: str
+    current_chunk: ChunkKey
+    occupancy: OccupancyStats
+    io: IOStats | None
+
+
+@dataclass(slots=True)
+class _ChunkState:
+    dirty: bool = False
+    origin: str = "new"  # "new", "disk", "memory", "stale", "corrupt"
+
+
+@dataclass(slots=True)
+class _Counters:
+    dropped_points: int = 0
+    corrupt_chunks: int = 0
+    failed_saves: int = 0
+    chunks_saved: int = 0
+    chunks_loaded: int = 0
+    nonfinite_points: int = 0
+    scans: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class _StoreMetadata(Mapping[ChunkKey, ChunkTimestamp]):
+    """Read-only view of the store's ``.timestamp`` index for the loading policies."""
+
+    def __init__(self, store: FileChunkStore | None) -> None:
+        self._store = store
+
+    def __getitem__(self, key: ChunkKey) -> ChunkTimestamp:
+        stamp = self._store.timestamp(key) if self._store is not None else None
+        if stamp is None:
+            raise KeyError(key)
+        return stamp
+
+    def __iter__(self) -> Iterator[ChunkKey]:
+        return iter(self._store.keys() if self._store is not None else ())
+
+    def __len__(self) -> int:
+        return len(self._store.keys()) if self._store is not None else 0
+
+
+def occupancy_options(params: RollingParams) -> OccupancyOptions:
+    """The sensor model of ``params`` (probabilities, converted to log-odds once)."""
+    sensor = params.sensor_model
+    return OccupancyOptions(
+        hit=sensor.hit,
+        miss=sensor.miss,
+        clamp_min=sensor.min,
+        clamp_max=sensor.max,
+        threshold=params.occupancy.occupancy_threshold,
+    )
+
+
+def make_loading_policy(params: RollingParams) -> LoadingPolicy:
+    """The loading policy named in ``params``, built from its own parameters (A8)."""
+    policy = params.rolling.loading_policy
+    name = policy.canonical_name
+    kwargs: dict[str, Any]
+    if name == "planar":
+        kwargs = {
+            "radius": policy.planar.radius,
+            "z_min": policy.planar.z_min,
+            "z_max": policy.planar.z_max,
+            "use_relative": policy.planar.use_relative,
+        }
+    elif name == "temporal":
+        kwargs = {
+            "radius": policy.temporal.radius,
+            "age_weightage": policy.temporal.age_weightage,
+            "max_age_s": policy.temporal.max_age_s,
+        }
+    else:
+        kwargs = {"radius": policy.neighborhood.radius}
+    return make_policy(name, **kwargs)
+
+
+class RollingOccupancyMap:
+    """A probabilistic occupancy map of unbounded extent with bounded memory.
+
+    Args:
+        params: all parameters (``RollingParams()`` gives the original's defaults).
+        clock_ns: wall clock in ns since the Unix epoch (for ``.timestamp`` files and the
+            temporal policy); injectable for tests.
+
+    With ``rolling.asyncio.enable_io`` false there is no disk at all: chunks that leave the
+    window are forgotten (a sliding local map).
+    """
+
+    def __init__(
+        self, params: RollingParams | None = None, *, clock_ns: Callable[[], int] = time.time_ns
+    ) -> None:
+        self._params = params if params is not None else RollingParams()
+        p = self._params
+        self._clock_ns = clock_ns
+        self._coords = ChunkCoordinateSystem(
+            p.occupancy.resolution, p.rolling.coordinate_system.chunk_size
+        )
+        self._map = OccupancyMap(p.occupancy.resolution, occupancy_options(p))
+        self._transitions = TransitionManager(
+            p.rolling.transition_manager.hysteresis_ratio, self._coords
+        )
+        self._policy = make_loading_policy(p)
+        self._store: FileChunkStore | None = None
+        self._io: ChunkIO | None = None
+        if p.rolling.asyncio.enable_io:
+            self._store = FileChunkStore(p.rolling.storage.full_save_folder_path)
+            self._io = ChunkIO(
+                self._store,
+                self._coords,
+                num_load_threads=p.rolling.asyncio.num_load_threads,
+                num_save_threads=p.rolling.asyncio.num_save_threads,
+                clock_ns=clock_ns,
+            )
+        self._metadata = _StoreMetadata(self._store)
+        self._active: dict[ChunkKey, _ChunkState] = {}
+        self._wanted: set[ChunkKey] = set()
+        self._pending: set[ChunkKey] = set()
+        self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
+        self._counters = _Counters()
+        self._closed = False
+        log.info(
+            "rolling map: resolution %.3f m, chunk %.2f m (%d voxels), policy %s, storage %s",
+            p.occupancy.resolution,
+            self._coords.chunk_size,
+            self._coords.voxels_per_chunk,
+            self._policy.describe(),
+            self._store.root if self._store is not None else "off (sliding window)",
+        )
+
+    # ------------------------------------------------------------------ context
+    def __enter__(self) -> RollingOccupancyMap:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # --------------------------------------------------------------- properties
+    @property
+    def params(self) -> RollingParams:
+        """The parameters this map was built with."""
+        return self._params
+
+    @property
+    def coordinate_system(self) -> ChunkCoordinateSystem:
+        """Which voxel belongs to which chunk."""
+        return self._coords
+
+    @property
+    def resolution(self) -> float:
+        """Voxel edge length, metres."""
+        return self._map.resolution
+
+    @property
+    def current_chunk(self) -> ChunkKey:
+        """The transition manager's reference chunk."""
+        return self._transitions.reference_chunk
+
+    @property
+    def transition_state(self) -> TransitionState:
+        """The transition manager's state."""
+        return self._transitions.state
+
+    @property
+    def dropped_points(self) -> int:
+        """Endpoints dropped so far because their chunk was not in memory."""
+        return self._counters.dropped_points
+
+    @property
+    def store(self) -> FileChunkStore | None:
+        """The chunk store, or None when I/O is disabled."""
+        return self._store
+
+    def active_chunks(self) -> list[ChunkKey]:
+        """Chunks in memory, sorted."""
+        return sorted(self._active)
+
+    def dirty_chunks(self) -> list[ChunkKey]:
+        """Active chunks changed since they were loaded or saved, sorted."""
+        return sorted(k for k, s in self._active.items() if s.dirty)
+
+    def pending_chunks(self) -> list[ChunkKey]:
+        """Chunks whose load is in flight, sorted."""
+        return sorted(self._pending)
+
+    # ------------------------------------------------------------------ updates
+    def insert_point_cloud(
+        self, points: ArrayLike, origin: ArrayLike, max_range: float | None = None
+    ) -> UpdateStats:
+        """Integrate one scan given in the map frame.
+
+        Args:
+            points: (N, 3) float points in the map frame, metres. An empty (0, 3) cloud is
+                valid: it moves the window without touching cells.
+            origin: (3,) sensor position in the map frame, metres.
+            max_range: metres; defaults to ``sensor_model.max_range``.
+
+        Returns:
+            What the update did.
+        """
+        self._check_open()
+        started = time.perf_counter()
+        cloud, n_in, n_outside_z = self._filter_height(points)
+        sensor = np.asarray(origin, dtype=np.float64).reshape(-1)
+        if sensor.shape != (3,) or not np.all(np.isfinite(sensor)):
+            raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
+        range_m = self._params.sensor_model.max_range if max_range is None else max_range
+
+        loaded = self._merge_finished_loads()
+        moved = self._transitions.update(sensor)
+        created = evicted = requested = 0
+        if moved:
+            created, evicted, requested = self._update_window(sensor)
+
+        chunk_filter = self._chunk_filter()
+        scan_started = time.perf_counter()
+        self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
+        scan_s = time.perf_counter() - scan_started
+        result = self._map.last_result
+        assert result is not None
+        for key in chunk_filter.dirty_chunks():
+            self._active[key].dirty = True
+        self._drain_evictions(_MAINTENANCE_SHARE * scan_s)
+        nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
+        self._counters.nonfinite_points = self._map.dropped_nonfinite_points
+        self._counters.dropped_points += result.dropped_points
+        self._counters.scans += 1
+        return UpdateStats(
+            points_in=n_in,
+            points_nonfinite=nonfinite,
+            points_outside_z=n_outside_z,
+            dropped_points=result.dropped_points,
+            changed_cells=result.changed_cells,
+            transition=moved,
+            chunks_loaded=loaded,
+            chunks_created=created,
+            chunks_evicted=evicted,
+            loads_requested=requested,
+            duration_s=time.perf_counter() - started,
+        )
+
+    def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
+        """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""
+        from rolling_bonxai.grid.scan import as_points
+
+        cloud = as_points(points)
+        n_in = int(cloud.shape[0])
+        occ = self._params.occupancy
+        if np.isinf(occ.occupancy_min_z) and np.isinf(occ.occupancy_max_z):
+            return cloud, n_in, 0
+        z = cloud[:, 2]
+        outside = (z < occ.occupancy_min_z) | (z > occ.occupancy_max_z)
+        n_outside = int(np.count_nonzero(outside))
+        return (cloud[~outside] if n_outside else cloud), n_in, n_outside
+
+    def _context(self, position: NDArray[np.float64]) -> PolicyContext:
+        return PolicyContext(
+            robot_position=(float(position[0]), float(position[1]), float(position[2])),
+            current_chunk=self._transitions.reference_chunk,
+            now_ns=self._clock_ns(),
+            metadata=self._metadata,
+        )
+
+    def _update_window(self, position: NDArray[np.float64]) -> tuple[int, int, int]:
+        """Bring the active set in line with the policy. Returns (created, evicted, requested)."""
+        ctx = self._context(position)
+        wanted = wanted_chunks(self._policy, ctx, _search_radius(self._policy, ctx.current_chunk))
+        self._wanted = {key for key, _ in wanted}
+        evicted = self._evict([key for key in self._active if key not in self._wanted])
+        if self._io is not None:
+            for key in [k for k in self._pending if k not in self._wanted]:
+                if self._io.cancel_load(key):
+                    self._pending.discard(key)
+        created = requested = 0
+        for key, priority in wanted:
+            if key in self._active or key in self._pending:
+                continue
+            if key in self._evicting:  # left and came back before its cells were taken out
+                self._active[key] = _ChunkState(dirty=self._evicting.pop(key), origin="memory")
+                continue
+            if self._io is not None and self._io.on_disk(key):
+                if (
+                    self._store is not None
+                    and self._store.contains(key)
+                    and self._policy.is_stale(key, ctx)
+                ):
+                    self._io.set_aside(key, "stale")
+                    self._active[key] = _ChunkState(origin="stale")
+                    created += 1
+                    continue
+                is_reference = key == ctx.current_chunk
+                self._io.request_load(key, _REFERENCE_PRIORITY if is_reference else priority)
+                self._pending.add(key)
+                requested += 1
+            else:
+                self._active[key] = _ChunkState(origin="new")
+                created += 1
+        return created, evicted, requested
+
+    def _evict(self, keys: list[ChunkKey]) -> int:
+        """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
+        for key in keys:
+            self._evicting[key] = self._active.pop(key).dirty
+        return len(keys)
+
+    def _drain_evictions(self, budget_s: float) -> None:
+        """Take deactivated chunks out of the grid, oldest first, handing dirty ones to the saver.
+
+        Spends about ``budget_s`` (at least one chunk per call) so a transition does not make
+        one scan slow; more when the backlog exceeds the active set, to bound memory.
+        """
+        deadline = time.perf_counter() + budget_s
+        while self._evicting:
+            key, dirty = next(iter(self._evicting.items()))
+            del self._evicting[key]
+            lo, hi = self._coords.chunk_voxel_bounds(key)
+            voxels, values = self._map.grid.take_box(lo, hi, remove=True)
+            if dirty and self._io is not None:
+                self._io.submit_save(key, ChunkCells(voxels, values))
+                self._counters.chunks_saved += 1
+            over_budget = time.perf_counter() >= deadline
+            if over_budget and len(self._evicting) <= max(len(self._active), 1):
+                break
+
+    def _merge_finished_loads(self) -> int:
+        """Promote finished loads that are still wanted; note failures. Returns merged count."""
+        if self._io is None:
+            return 0
+        results, failures = self._io.poll()
+        for failure in failures:
+            self._counters.failed_saves += 1
+            log.error("saving chunk %s failed (kept in memory): %s", failure.key, failure.error)
+        merged = 0
+        for result in results:
+            self._pending.discard(result.key)
+            if result.key not in self._wanted or result.key in self._active:
+                continue
+            merged += self._promote(result)
+        return merged
+
+    def _promote(self, result: LoadResult) -> int:
+        key = result.key
+        if result.error is not None:
+            if isinstance(result.error, ChunkFormatError):
+                self._counters.corrupt_chunks += 1
+                log.warning(
+                    "chunk %s is unreadable (%s); moved to %s, starting it empty",
+                    key,
+                    result.error,
+                    result.quarantined_to,
+                )
+                self._active[key] = _ChunkState(origin="corrupt")
+                return 1
+            # A transient read error: do not activate (an empty chunk would later be saved
+            # over the good file); it is requested again at the next transition.
+            log.error("could not read chunk %s: %s", key, result.error)
+            return 0
+        cells = result.cells if result.cells is not None else ChunkCells.empty()
+        if cells.voxels.shape[0]:
+            self._map.set_cells(cells.voxels, cells.logodds)
+        # A chunk served from a pending or failed save may not be on disk yet.
+        self._active[key] = _ChunkState(dirty=result.source == "memory", origin=result.source)
+        self._counters.chunks_loaded += 1
+        return 1
+
+    def _chunk_filter(self) -> ChunkFilter:
+        keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64).reshape(-1, 3)
+        lut_lo = keys.min(axis=0)
+        shape = tuple(int(x) for x in keys.max(axis=0) - lut_lo + 1)
+        active = np.zeros(shape, dtype=np.uint8)
+        if self._active:
+            index = keys - lut_lo
+            active[index[:, 0], index[:, 1], index[:, 2]] = 1
+        return ChunkFilter(
+            voxels_per_chunk=self._coords.voxels_per_chunk,
+            offset=self._coords.voxel_offset,
+            lut_lo=lut_lo,
+            active=active,
+        )
+
+    # ------------------------------------------------------------------ queries
+    def is_occupied(self, points: ArrayLike) -> NDArray[np.bool_]:
+        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory."""
+        return self._map.is_occupied(points)
+
+    def is_free(self, points: ArrayLike) -> NDArray[np.bool_]:
+        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory."""
+        return self._map.is_free(points)
+
+    def is_unknown(self, points: ArrayLike) -> NDArray[np.bool_]:
+        """(N,) bool for (N, 3) map-frame points; True where the chunk is not in memory."""
+        return self._map.is_unknown(points)
+
+    def logodds_at(self, voxels: ArrayLike) -> NDArray[np.int32]:
+        """(N,) int32 log-odds of (N, 3) voxels; 0 where unknown or not in memory."""
+        return self._map.logodds_at(voxels)
+
+    def occupied_voxels(self) -> NDArray[np.int32]:
+        """(K, 3) int32 occupied voxels of all active chunks (each voxel once)."""
+        return self._map.occupied_voxels()
+
+    def free_voxels(self) -> NDArray[np.int32]:
+        """(K, 3) int32 free voxels of all active chunks."""
+        return self._map.free_voxels()
+
+    def cells(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        """Every cell in memory: (K, 3) int32 voxels and (K,) int32 log-odds."""
+        return self._map.cells()
+
+    def chunk_cells(self, key: ChunkKey) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        """Cells of one active chunk: (K, 3) int32 voxels and (K,) int32 log-odds."""
+        lo, hi = self._coords.chunk_voxel_bounds(key)
+        return self._map.grid.take_box(lo, hi, remove=False)
+
+    def stats(self, full: bool = False) -> RollingStats:
+        """Counts over all chunks; ``full`` also classifies every cell (O(cells))."""
+        occupancy = self._map.stats()
+        if full and occupancy.has_data:
+            voxels, values = self._map.cells()
+            occupancy = summarize_cells(
+                occupancy, voxels, values, self._map.options.threshold_logodds
+            )
+        io = self._io.stats() if self._io is not None else None
+        dirty = sum(1 for s in self._active.values() if s.dirty)
+        return RollingStats(
+            active_chunks=len(self._active),
+            dirty_chunks=dirty,
+            clean_chunks=len(self._active) - dirty,
+            pending_loads=len(self._pending),
+            evicting_chunks=len(self._evicting),
+            pending_saves=len(self._io.pending_saves()) if self._io is not None else 0,
+            unsaved_chunks=len(self._io.unsaved_keys()) if self._io is not None else 0,
+            dropped_points=self._counters.dropped_points,
+            corrupt_chunks=self._counters.corrupt_chunks,
+            failed_saves=self._counters.failed_saves,
+            chunks_saved=self._counters.chunks_saved,
+            chunks_loaded=self._counters.chunks_loaded,
+            transition_state=self._transitions.state.name,
+            current_chunk=self._transitions.reference_chunk,
+            occupancy=occupancy,
+            io=io,
+        )
+
+    def wait_for_loads(self, timeout_s: float | None = None) -> bool:
+        """Block until every requested load finished and merge them (tests, offline tools).
+
+        The mapping loop itself never waits: it merges whatever finished at each insert.
+
+        Returns:
+            False if the timeout expired first.
+        """
+        self._check_open()
+        done = True
+        if self._io is not None:
+            done = self._io.wait_for_loads(timeout_s=timeout_s)
+        self._merge_finished_loads()
+        return done
+
+    # -------------------------------------------------------------- persistence
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Save every dirty chunk (they stay in memory, now clean) and wait for the saves.
+
+        Returns:
+            True if every save succeeded (always True without I/O).
+        """
+        self._check_open()
+        self._drain_evictions(math.inf)
+        if self._io is None:
+            return True
+        dirty = self.dirty_chunks()
+        if dirty:
+            for key in dirty:
+                self._io.submit_save(key, ChunkCells(*self.chunk_cells(key)))
+                self._active[key].dirty = False
+                self._counters.chunks_saved += 1
+        self._io.retry_failed_saves()
+        ok = self._io.flush(timeout_s)
+        self._merge_finished_loads()
+        return ok
+
+    def close(self) -> None:
+        """Save every dirty chunk, wait for all saves and stop the workers (idempotent).
+
+        Raises:
+            StorageError: if some chunks could not be written; they are named.
+        """
+        if self._closed:
+            return
+        try:
+            if self._io is not None:
+                self.flush()
+        finally:
+            self._closed = True
+            if self._io is not None:
+                self._io.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("this RollingOccupancyMap is closed")
+
+
+def _search_radius(policy: LoadingPolicy, current: ChunkKey) -> int:
+    """Chebyshev radius around ``current`` that covers everything ``policy`` wants.
+
+    The planar policy's z band can lie away from the robot; the search reaches it but is
+    capped at ``_MAX_SEARCH_RADIUS`` chunks (a robot far outside its band maps nothing).
+    """
+    if isinstance(policy, PlanarNeighborhoodPolicy):
+        z_lo, z_hi = policy.z_range(current[2])
+        reach = max(abs(z_lo - current[2]), abs(z_hi - current[2]))
+        return min(max(policy.radius, reach), _MAX_SEARCH_RADIUS)
+    return policy.radius

@@ -1,0 +1,52 @@
+"""Shared fixtures: tiny rolling-map parameters and synthetic scans."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.config import RollingParams
+
+
+def rolling_params(
+    root: Path | None,
+    *,
+    resolution: float = 0.1,
+    chunk_size: float = 1.6,
+    radius: int = 1,
+    policy: str = "neighbourhood",
+    overrides: dict[str, object] | None = None,
+) -> RollingParams:
+    """Small, fast parameters; I/O on when ``root`` is given."""
+    values: dict[str, object] = {
+        "occupancy.resolution": resolution,
+        "rolling.coordinate_system.chunk_size": chunk_size,
+        "rolling.loading_policy.name": policy,
+        "rolling.loading_policy.neighborhood.radius": radius,
+        "rolling.loading_policy.temporal.radius": radius,
+        "rolling.asyncio.enable_io": root is not None,
+        "rolling.storage.full_save_folder_path": str(root) if root is not None else "",
+        "sensor_model.max_range": 10.0,
+    }
+    values.update(overrides or {})
+    return RollingParams().with_overrides(**values)
+
+
+def ring_scan(
+    origin: np.ndarray, radius_m: float, n: int = 360, seed: int = 0, z_spread: float = 0.6
+) -> np.ndarray:
+    """(n, 3) points on a noisy vertical cylinder around ``origin`` (a room's walls)."""
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    r = radius_m + rng.normal(0, 0.02, n)
+    z = rng.uniform(-z_spread, z_spread, n)
+    return np.stack(
+        [origin[0] + r * np.cos(angle), origin[1] + r * np.sin(angle), origin[2] + z], 1
+    )
+
+
+@pytest.fixture
+def store_root(tmp_path: Path) -> Path:
+    return tmp_path / "chunks"

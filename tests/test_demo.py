@@ -169,3 +169,20 @@ def test_signal_stops_cleanly_and_saves_everything(
         path = out / "chunks" / "_".join(map(str, info.key))
         decode_cells((path / f"{path.name}.chunk").read_bytes())
     assert not list((out / "chunks").rglob("*.rbtmp"))
+
+
+def test_demo_without_matplotlib_skips_pictures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    out = tmp_path / "out"
+    result = runner.invoke(
+        app, ["demo", "--out", str(out), "--scans", "3", "--quiet", *SMALL_LIDAR]
+    )
+    assert result.exit_code == 0, result.output
+    assert "pictures skipped" in result.stdout
+    assert "install rolling-bonxai[plot]" in result.stdout
+    assert not (out / "map.png").exists()
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["pictures"] == []
+    assert summary["revisit"]["passed"] is True

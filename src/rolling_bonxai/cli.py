@@ -56,13 +56,13 @@ app = typer.Typer(
 def _stderr() -> Console:
     from rich.console import Console
 
-    return Console(stderr=True, soft_wrap=True)
+    return Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
 
 
 def _stdout() -> Console:
     from rich.console import Console
 
-    return Console(soft_wrap=True)
+    return Console(soft_wrap=True, markup=False, highlight=False)
 
 
 @app.callback()
@@ -85,7 +85,9 @@ def _root(
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
-    _stderr().print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    from rich.text import Text
+
+    _stderr().print(Text.assemble(("error: ", "bold red"), message))
     return typer.Exit(code)
 
 
@@ -208,7 +210,10 @@ def _summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ("insert time mean / worst", f"{s.mean_insert_ms:.1f} / {s.worst_insert_ms:.1f} ms"),
         ("mapping wall time", f"{s.wall_s:,.1f} s"),
         ("chunks saved / loaded", f"{s.chunks_saved:,} / {s.chunks_loaded:,}"),
-        ("chunks on disk", f"{s.chunks_on_disk:,}"),
+        (
+            "chunks on disk / changed by the run",
+            f"{s.chunks_on_disk:,} / {len(s.touched_chunks):,}",
+        ),
         ("written / read", f"{_mb(s.bytes_written)} / {_mb(s.bytes_read)}"),
         ("save / load throughput", f"{s.save_mb_per_s:,.1f} / {s.load_mb_per_s:,.1f} MB/s"),
         ("peak RSS", _mb(s.peak_rss_bytes)),
@@ -272,7 +277,7 @@ def demo(
     save_threads: Annotated[int, typer.Option(help="Chunk save workers.", min=1)] = 2,
     load_threads: Annotated[int, typer.Option(help="Chunk load workers.", min=1)] = 2,
     pictures: Annotated[
-        bool, typer.Option(help="Write map.png and memory.png (needs rolling-bonxai[plot]).")
+        bool, typer.Option(help="Write map.png and memory.png (needs rolling-bonxai\\[plot]).")
     ] = True,
     revisit_check: Annotated[
         bool, typer.Option(help="Reload the saved map and compare the start area.")

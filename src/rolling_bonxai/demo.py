@@ -452,7 +452,8 @@ def run_demo(
     params = demo_params(config)
     stale = prepare_demo_output(config.out_dir)
     if stale:
-        notify(f"removing the previous demo output in {config.out_dir} ({len(stale)} entries)")
+        names = ", ".join(p.name for p in stale)
+        notify(f"removing the previous demo output in {config.out_dir}: {names}")
         _wipe(stale)
     config.out_dir.mkdir(parents=True, exist_ok=True)
     (config.out_dir / DEMO_MARKER).write_text("rolling-bonxai demo output\n", encoding="ascii")

@@ -45,6 +45,7 @@ from __future__ import annotations
 import heapq
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -60,6 +61,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_key
 from rolling_bonxai.errors import ChunkFormatError, StorageError
+from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.types import ChunkKey
@@ -86,6 +88,20 @@ _MAX_LISTED_KEYS = 20
 # ---------------------------------------------------------------------------------------------
 
 
+_WORKER_NICENESS = 5
+
+
+def _yield_to_mapping_thread() -> None:
+    """Lower this worker thread's CPU priority (Linux: per-thread nice), best effort.
+
+    On a 2-core robot computer the mapping thread should win the CPU; disk work may wait.
+    """
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), _WORKER_NICENESS)
+    except (AttributeError, OSError):  # not Linux, or not permitted: keep the default
+        log.debug("could not lower the priority of I/O worker threads")
+
+
 def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
     arr = np.asarray(values)
     if arr.size == 0:
@@ -99,7 +115,9 @@ def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
         lo, hi = int(arr.min()), int(arr.max())
         if lo < _INT32_MIN or hi > _INT32_MAX:
             raise ValueError(f"{name} must fit int32, got values in [{lo}, {hi}]")
-    out = np.array(arr, dtype=np.int32, order="C", copy=True)
+    owned = arr.dtype == np.int32 and arr.flags.c_contiguous and arr.flags.owndata
+    # A fresh array the caller hands over is frozen in place; anything else is copied.
+    out = arr if owned else np.array(arr, dtype=np.int32, order="C", copy=True)
     out.flags.writeable = False
     return out
 
@@ -108,8 +126,10 @@ def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
 class ChunkCells:
     """The cells of one chunk, as saved to or loaded from disk.
 
-    Both arrays are private read-only copies (the constructor copies), so a snapshot handed
-    to :meth:`ChunkIO.submit_save` cannot change afterwards.
+    Both arrays are read-only: the constructor copies its inputs, except a C-contiguous int32
+    array that owns its memory, which it freezes in place (no copy on the eviction path; the
+    caller must not write through views it made earlier). A snapshot handed to
+    :meth:`ChunkIO.submit_save` therefore cannot change afterwards.
 
     Attributes:
         voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
@@ -308,8 +328,12 @@ class ChunkIO:
         self._saves_failed = 0
         self._load_seconds = 0.0
         self._save_seconds = 0.0
-        self._load_pool = ThreadPoolExecutor(num_load_threads, "rolling-bonxai-load")
-        self._save_pool = ThreadPoolExecutor(num_save_threads, "rolling-bonxai-save")
+        self._load_pool = ThreadPoolExecutor(
+            num_load_threads, "rolling-bonxai-load", initializer=_yield_to_mapping_thread
+        )
+        self._save_pool = ThreadPoolExecutor(
+            num_save_threads, "rolling-bonxai-save", initializer=_yield_to_mapping_thread
+        )
 
     def __enter__(self) -> ChunkIO:
         return self
@@ -594,8 +618,8 @@ class ChunkIO:
             raise ValueError(f"cells must be a ChunkCells, got {type(cells).__name__}")
         if len(cells):
             lo, hi = self._cs.chunk_voxel_bounds(key)
-            outside = ~np.all((cells.voxels >= lo) & (cells.voxels < hi), axis=1)
-            if outside.any():
+            if _kernels.count_outside_box(cells.voxels, lo, hi):
+                outside = ~np.all((cells.voxels >= lo) & (cells.voxels < hi), axis=1)
                 first = tuple(int(v) for v in cells.voxels[int(np.flatnonzero(outside)[0])])
                 raise ValueError(
                     f"{int(outside.sum())} voxels lie outside chunk {key} (voxel bounds "

@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 
 _REFERENCE_PRIORITY = 2.0  # the robot's own chunk loads before everything else
 _MAX_SEARCH_RADIUS = 16
-_MAINTENANCE_SHARE = 0.15  # eviction work per scan, as a share of the scan's own update time
+_MAINTENANCE_SHARE = 0.25  # load merging and eviction work per scan, share of the update time
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +73,8 @@ class UpdateStats:
         chunks_evicted: chunks taken out of memory.
         loads_requested: chunk loads queued.
         duration_s: wall time of the call, seconds.
+        integrate_s: of which the occupancy update itself, seconds.
+        maintenance_s: of which merging loads, window changes and eviction work, seconds.
     """
 
     points_in: int
@@ -86,6 +88,8 @@ class UpdateStats:
     chunks_evicted: int
     loads_requested: int
     duration_s: float
+    integrate_s: float
+    maintenance_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,6 +228,8 @@ class RollingOccupancyMap:
         self._wanted: set[ChunkKey] = set()
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
+        self._ready: list[LoadResult] = []  # finished loads not merged yet
+        self._last_integrate_s = 0.0
         self._counters = _Counters()
         self._closed = False
         log.info(
@@ -323,16 +329,18 @@ class RollingOccupancyMap:
         created = evicted = requested = 0
         if moved:
             created, evicted, requested = self._update_window(sensor)
-
         chunk_filter = self._chunk_filter()
-        scan_started = time.perf_counter()
+        integrate_started = time.perf_counter()
         self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
-        scan_s = time.perf_counter() - scan_started
+        integrate_s = time.perf_counter() - integrate_started
+        self._last_integrate_s = integrate_s
         result = self._map.last_result
         assert result is not None
         for key in chunk_filter.dirty_chunks():
             self._active[key].dirty = True
-        self._drain_evictions(_MAINTENANCE_SHARE * scan_s)
+        evict_started = time.perf_counter()
+        self._drain_evictions(_MAINTENANCE_SHARE * integrate_s)
+        finished = time.perf_counter()
         nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
@@ -348,7 +356,9 @@ class RollingOccupancyMap:
             chunks_created=created,
             chunks_evicted=evicted,
             loads_requested=requested,
-            duration_s=time.perf_counter() - started,
+            duration_s=finished - started,
+            integrate_s=integrate_s,
+            maintenance_s=(integrate_started - started) + (finished - evict_started),
         )
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
@@ -419,9 +429,12 @@ class RollingOccupancyMap:
         """Take deactivated chunks out of the grid, oldest first, handing dirty ones to the saver.
 
         Spends about ``budget_s`` (at least one chunk per call) so a transition does not make
-        one scan slow; more when the backlog exceeds the active set, to bound memory.
+        one scan slow, and more while the backlog exceeds two transitions' worth of chunks,
+        which bounds the memory held by chunks on their way out.
         """
         deadline = time.perf_counter() + budget_s
+        radius = max(self._policy.radius, 1)
+        backlog_bound = 2 * (2 * radius + 1) ** 2
         while self._evicting:
             key, dirty = next(iter(self._evicting.items()))
             del self._evicting[key]
@@ -430,20 +443,33 @@ class RollingOccupancyMap:
             if dirty and self._io is not None:
                 self._io.submit_save(key, ChunkCells(voxels, values))
                 self._counters.chunks_saved += 1
-            over_budget = time.perf_counter() >= deadline
-            if over_budget and len(self._evicting) <= max(len(self._active), 1):
+            if time.perf_counter() >= deadline and len(self._evicting) <= backlog_bound:
                 break
 
-    def _merge_finished_loads(self) -> int:
-        """Promote finished loads that are still wanted; note failures. Returns merged count."""
+    def _merge_finished_loads(self, budget_s: float | None = None) -> int:
+        """Promote finished loads that are still wanted; note failed saves.
+
+        The reference chunk goes first; the rest within about ``budget_s`` (default: a share
+        of the last update's time, at least one chunk), later ones at the next insert.
+
+        Returns:
+            The number of chunks promoted.
+        """
         if self._io is None:
             return 0
         results, failures = self._io.poll()
         for failure in failures:
             self._counters.failed_saves += 1
             log.error("saving chunk %s failed (kept in memory): %s", failure.key, failure.error)
+        self._ready.extend(results)
+        if budget_s is None:
+            budget_s = _MAINTENANCE_SHARE * self._last_integrate_s
+        deadline = time.perf_counter() + budget_s
+        reference = self._transitions.reference_chunk
+        self._ready.sort(key=lambda r: r.key != reference)
         merged = 0
-        for result in results:
+        while self._ready and (merged == 0 or time.perf_counter() < deadline):
+            result = self._ready.pop(0)
             self._pending.discard(result.key)
             if result.key not in self._wanted or result.key in self._active:
                 continue
@@ -565,7 +591,7 @@ class RollingOccupancyMap:
         done = True
         if self._io is not None:
             done = self._io.wait_for_loads(timeout_s=timeout_s)
-        self._merge_finished_loads()
+        self._merge_finished_loads(math.inf)
         return done
 
     # -------------------------------------------------------------- persistence
@@ -587,7 +613,7 @@ class RollingOccupancyMap:
                 self._counters.chunks_saved += 1
         self._io.retry_failed_saves()
         ok = self._io.flush(timeout_s)
-        self._merge_finished_loads()
+        self._merge_finished_loads(math.inf)
         return ok
 
     def close(self) -> None:

@@ -540,8 +540,35 @@ def lookup_cells(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _in_box(x: Int, y: Int, z: Int, lo: np.ndarray, hi: np.ndarray) -> bool:
-    return lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= z < hi[2]
+def _in_box(x: Int, y: Int, z: Int, box: tuple[Int, Int, Int, Int, Int, Int]) -> bool:
+    """Whether (x, y, z) lies in the half-open box (lo0, lo1, lo2, hi0, hi1, hi2)."""
+    return not (
+        x < box[0] or y < box[1] or z < box[2] or x >= box[3] or y >= box[4] or z >= box[5]
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[Int, Int, Int, Int, Int, Int]:
+    """The box [lo, hi) as six scalars (kept in registers by the callers' loops)."""
+    return (
+        np.int64(lo[0]),
+        np.int64(lo[1]),
+        np.int64(lo[2]),
+        np.int64(hi[0]),
+        np.int64(hi[1]),
+        np.int64(hi[2]),
+    )
+
+
+@njit(cache=True, nogil=True)
+def count_outside_box(voxels: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Int:
+    """Number of (K, 3) voxels outside the half-open box [lo, hi)."""
+    outside = 0
+    box = _box(lo, hi)
+    for i in range(voxels.shape[0]):
+        if not _in_box(voxels[i, 0], voxels[i, 1], voxels[i, 2], box):
+            outside += 1
+    return outside
 
 
 @njit(cache=True, nogil=True)
@@ -561,6 +588,7 @@ def gather_cells(
 
     ``out_voxels``/``out_logodds`` may have zero rows to only count. Returns the count.
     """
+    box = _box(lo, hi)
     count = 0
     capacity = out_voxels.shape[0]
     for b in range(n_blocks):
@@ -582,7 +610,7 @@ def gather_cells(
                 x = bx + (ci & 7)
                 y = by + ((ci >> 3) & 7)
                 z = bz + (ci >> 6)
-                if not _in_box(x, y, z, lo, hi):
+                if not _in_box(x, y, z, box):
                     continue
                 value = logodds[b, ci]
                 if value < lo_logodds or value > hi_logodds:
@@ -609,6 +637,7 @@ def clear_box(
     hi: np.ndarray,
 ) -> Int:
     """Delete every cell with voxel in [lo, hi); drop blocks left empty. Returns cells removed."""
+    box = _box(lo, hi)
     n_blocks = meta[META_BLOCKS]
     empty = np.zeros(n_blocks, dtype=np.int64)
     n_empty = 0
@@ -630,7 +659,7 @@ def clear_box(
             x = bx + (ci & 7)
             y = by + ((ci >> 3) & 7)
             z = bz + (ci >> 6)
-            if _in_box(x, y, z, lo, hi):
+            if _in_box(x, y, z, box):
                 mask[b, w] &= ~bit
                 removed += 1
             else:
@@ -754,6 +783,7 @@ def take_box_ordered(
     Returns:
         The number of cells written.
     """
+    box = _box(lo, hi)
     count = 0
     r_lo0, r_lo1, r_lo2 = lo[0] >> 5, lo[1] >> 5, lo[2] >> 5
     r_hi0, r_hi1, r_hi2 = (hi[0] - 1) >> 5, (hi[1] - 1) >> 5, (hi[2] - 1) >> 5
@@ -793,7 +823,7 @@ def take_box_ordered(
                             x = x0 + (ci & 7)
                             y = y0 + ((ci >> 3) & 7)
                             z = z0 + (ci >> 6)
-                            if not inside and not _in_box(x, y, z, lo, hi):
+                            if not inside and not _in_box(x, y, z, box):
                                 keep |= bit
                                 continue
                             out_voxels[count, 0] = x

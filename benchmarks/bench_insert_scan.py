@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "### Occupied-voxel agreement with octomap (discretize off)",
         "",
-        "| workload | Jaccard after cold (|ours| / |octomap|) | Jaccard after warm "
+        "| workload | Jaccard after cold (ours / octomap occupied count) | Jaccard after warm "
         "| our free voxels that octomap calls free |",
         "| --- | --- | --- | --- |",
         *quality_rows,

@@ -28,8 +28,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from _common import machine_info
+
 from rolling_bonxai import OccupancyMap, RollingOccupancyMap, RollingParams, sim, warmup
 from rolling_bonxai.rolling_map import occupancy_options
 
@@ -185,17 +185,14 @@ def main() -> None:
     print(f"| median / p99 scan | {drive['median_ms']:.1f} / {drive['p99_ms']:.1f} ms | |")
     print(f"| worst transition scan | {drive['worst_transition_ms']:.1f} ms | |")
     print(f"| worst transition / median | {drive['worst_over_median']:.2f} | <= 1.2 |")
-    print(
-        f"| RSS at 200 m / max after | {drive['rss_at_200m_mb']:.0f} / {drive['rss_max_after_200m_mb']:.0f} MiB | |"
-    )
+    rss = f"{drive['rss_at_200m_mb']:.0f} / {drive['rss_max_after_200m_mb']:.0f} MiB"
+    print(f"| RSS at 200 m / max after | {rss} | |")
     print(f"| RSS flatness | {drive['rss_flatness']:.2f} | <= 1.1 |")
     print(f"| map memory (max) | {drive['map_mb_max']:.0f} MiB | |")
-    print(
-        f"| chunk save throughput | {drive['save_mb_s']:.0f} MB/s ({drive['saved_mb']:.0f} MiB, {drive['chunks_saved']} chunks) | |"
-    )
-    print(
-        f"| chunk load throughput | {drive['load_mb_s']:.0f} MB/s ({drive['loaded_mb']:.0f} MiB, {drive['chunks_loaded']} chunks) | |"
-    )
+    saved = f"{drive['saved_mb']:.0f} MiB, {drive['chunks_saved']} chunks"
+    loaded = f"{drive['loaded_mb']:.0f} MiB, {drive['chunks_loaded']} chunks"
+    print(f"| chunk save throughput | {drive['save_mb_s']:.0f} MB/s ({saved}) | |")
+    print(f"| chunk load throughput | {drive['load_mb_s']:.0f} MB/s ({loaded}) | |")
     if args.json:
         args.json.write_text(
             json.dumps(

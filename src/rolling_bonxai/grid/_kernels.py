@@ -542,9 +542,7 @@ def lookup_cells(
 @njit(cache=True, nogil=True, inline="always")
 def _in_box(x: Int, y: Int, z: Int, box: tuple[Int, Int, Int, Int, Int, Int]) -> bool:
     """Whether (x, y, z) lies in the half-open box (lo0, lo1, lo2, hi0, hi1, hi2)."""
-    return not (
-        x < box[0] or y < box[1] or z < box[2] or x >= box[3] or y >= box[4] or z >= box[5]
-    )
+    return not (x < box[0] or y < box[1] or z < box[2] or x >= box[3] or y >= box[4] or z >= box[5])
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -962,3 +960,105 @@ def _put_i32(out: np.ndarray, pos: Int, value: Int) -> None:
 def _put_u64(out: np.ndarray, pos: Int, value: np.uint64) -> None:
     for b in range(8):
         out[pos + b] = (value >> np.uint64(8 * b)) & np.uint64(0xFF)
+
+
+# ``bonxai_unpack`` error codes (status[0]); status = [code, offset, needed, root, slot, key].
+UNPACK_OK = 0
+UNPACK_TRUNCATED_ROOT = 1
+UNPACK_TRUNCATED_LEAF = 2
+UNPACK_TRUNCATED_CELLS = 3
+UNPACK_MISALIGNED_ROOT = 4
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _get_u64(buf: np.ndarray, pos: Int) -> np.uint64:
+    value = np.uint64(0)
+    for b in range(8):
+        value |= np.uint64(buf[pos + b]) << np.uint64(8 * b)
+    return value
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _get_i32(buf: np.ndarray, pos: Int) -> Int:
+    value = (
+        np.int64(buf[pos])
+        | (np.int64(buf[pos + 1]) << 8)
+        | (np.int64(buf[pos + 2]) << 16)
+        | (np.int64(buf[pos + 3]) << 24)
+    )
+    return value - (np.int64(1) << 32) if value >= (np.int64(1) << 31) else value
+
+
+@njit(cache=True, nogil=True)
+def bonxai_unpack(
+    buf: np.ndarray,
+    pos: Int,
+    n_roots: Int,
+    out_voxels: np.ndarray,
+    out_logodds: np.ndarray,
+    out_update_ids: np.ndarray,
+    root_keys: np.ndarray,
+    status: np.ndarray,
+) -> Int:
+    """Walk a Bonxai body (after the root count) checking every length against the buffer.
+
+    With zero-row outputs it only counts and validates. ``root_keys`` (n_roots, 3) receives
+    each root key. On an error ``status`` holds [code, offset, bytes needed, root, slot, 0]
+    and the return value is -1; otherwise it returns the number of cells and ``status[1]`` is
+    the offset just past the body.
+    """
+    size = buf.shape[0]
+    fill = out_voxels.shape[0] > 0
+    count = 0
+    for r in range(n_roots):
+        if pos + 20 > size:
+            status[0], status[1], status[2], status[3] = UNPACK_TRUNCATED_ROOT, pos, 20, r
+            return -1
+        kx, ky, kz = _get_i32(buf, pos), _get_i32(buf, pos + 4), _get_i32(buf, pos + 8)
+        root_keys[r, 0], root_keys[r, 1], root_keys[r, 2] = kx, ky, kz
+        if (kx & 31) or (ky & 31) or (kz & 31):
+            status[0], status[1], status[3] = UNPACK_MISALIGNED_ROOT, pos, r
+            return -1
+        inner_mask = _get_u64(buf, pos + 12)
+        pos += 20
+        for slot in range(64):
+            if not ((inner_mask >> np.uint64(slot)) & np.uint64(1)):
+                continue
+            if pos + 64 > size:
+                status[0], status[1], status[2] = UNPACK_TRUNCATED_LEAF, pos, 64
+                status[3], status[4] = r, slot
+                return -1
+            n_cells = 0
+            for w in range(MASK_WORDS):
+                word = _get_u64(buf, pos + 8 * w)
+                while word:
+                    word &= word - np.uint64(1)
+                    n_cells += 1
+            if pos + 64 + 8 * n_cells > size:
+                status[0], status[1], status[2] = UNPACK_TRUNCATED_CELLS, pos + 64, 8 * n_cells
+                status[3], status[4], status[5] = r, slot, n_cells
+                return -1
+            if fill:
+                ox = kx + ((slot & 3) << 3)
+                oy = ky + (((slot >> 2) & 3) << 3)
+                oz = kz + ((slot >> 4) << 3)
+                cell_pos = pos + 64
+                c = count
+                for w in range(MASK_WORDS):
+                    word = _get_u64(buf, pos + 8 * w)
+                    while word:
+                        k = _lowest_bit_index(word)
+                        word &= word - np.uint64(1)
+                        ci = w * 64 + k
+                        out_voxels[c, 0] = ox + (ci & 7)
+                        out_voxels[c, 1] = oy + ((ci >> 3) & 7)
+                        out_voxels[c, 2] = oz + (ci >> 6)
+                        out_update_ids[c] = _get_i32(buf, cell_pos)
+                        out_logodds[c] = _get_i32(buf, cell_pos + 4)
+                        cell_pos += 8
+                        c += 1
+            count += n_cells
+            pos += 64 + 8 * n_cells
+    status[0] = UNPACK_OK
+    status[1] = pos
+    return count

@@ -198,6 +198,41 @@ def _first_duplicate(sorted_vox: NDArray[np.int32]) -> tuple[int, ...]:
     return tuple(int(c) for c in sorted_vox[int(np.flatnonzero(same)[0])])
 
 
+def _unpack_error(
+    source: str, status: NDArray[np.int64], root_keys: NDArray[np.int64], size: int
+) -> ChunkFormatError:
+    code, offset, needed, root, slot, n_cells = (int(v) for v in status)
+    remain = f"but only {size - offset} remain (file is {size} bytes)"
+    if code == _kernels.UNPACK_MISALIGNED_ROOT:
+        key = tuple(int(c) for c in root_keys[root])
+        return _fail(source, offset, f"root {root} key {key} is not a multiple of 32")
+    if code == _kernels.UNPACK_TRUNCATED_ROOT:
+        return _fail(
+            source,
+            offset,
+            f"truncated: root {root} key and inner mask needs {needed} bytes {remain}",
+        )
+    key = tuple(int(c) for c in root_keys[root])
+    if code == _kernels.UNPACK_TRUNCATED_LEAF:
+        what = f"leaf mask of root {key} inner slot {slot}"
+    else:
+        what = f"{n_cells} cells of root {key} inner slot {slot}"
+    return _fail(source, offset, f"truncated: {what} needs {needed} bytes {remain}")
+
+
+def _check_unique_roots(source: str, root_keys: NDArray[np.int64], start: int) -> None:
+    """Reject a body that lists the same root block twice."""
+    if root_keys.shape[0] < 2:
+        return
+    order = np.lexsort((root_keys[:, 2], root_keys[:, 1], root_keys[:, 0]))
+    ordered = root_keys[order]
+    same = np.flatnonzero((ordered[1:] == ordered[:-1]).all(axis=1))
+    if same.size:
+        r = int(max(order[same[0]], order[same[0] + 1]))
+        key = tuple(int(c) for c in root_keys[r])
+        raise _fail(source, start, f"root {r} key {key} appears twice")
+
+
 def _fail(source: str, offset: int, message: str) -> ChunkFormatError:
     return ChunkFormatError(f"{source}: byte {offset}: {message}")
 
@@ -294,57 +329,23 @@ def decode_cells(data: bytes | bytearray | memoryview, *, source: str = "<buffer
             f"{size - pos} remain",
         )
 
-    seen: set[tuple[int, int, int]] = set()
-    leaf_origins: list[tuple[int, int, int]] = []
-    leaf_indices: list[NDArray[np.intp]] = []
-    cell_blocks: list[NDArray[np.void]] = []
-    for r in range(n_roots):
-        need(_ROOT_HEAD_BYTES, f"root {r} key and inner mask")
-        key_arr = np.frombuffer(buf, dtype="<i4", count=3, offset=pos)
-        key = (int(key_arr[0]), int(key_arr[1]), int(key_arr[2]))
-        if any(c & _ROOT_ALIGN_MASK for c in key):
-            raise _fail(source, pos, f"root {r} key {key} is not a multiple of 32")
-        if key in seen:
-            raise _fail(source, pos, f"root {r} key {key} appears twice")
-        seen.add(key)
-        inner_mask = np.frombuffer(buf, dtype=np.uint8, count=8 * _INNER_WORDS, offset=pos + 12)
-        inner_set = np.flatnonzero(np.unpackbits(inner_mask, bitorder="little"))
-        pos += _ROOT_HEAD_BYTES
-        for slot in inner_set.tolist():
-            need(_LEAF_HEAD_BYTES, f"leaf mask of root {key} inner slot {slot}")
-            leaf_mask = np.frombuffer(buf, dtype=np.uint8, count=_LEAF_HEAD_BYTES, offset=pos)
-            leaf_set = np.flatnonzero(np.unpackbits(leaf_mask, bitorder="little"))
-            pos += _LEAF_HEAD_BYTES
-            n_cells = int(leaf_set.size)
-            need(_CELL_BYTES * n_cells, f"{n_cells} cells of root {key} inner slot {slot}")
-            cell_blocks.append(np.frombuffer(buf, dtype=CELL_DTYPE, count=n_cells, offset=pos))
-            pos += _CELL_BYTES * n_cells
-            leaf_origins.append(
-                (
-                    key[0] + ((slot & _INNER_MASK) << LEAF_BITS),
-                    key[1] + (((slot >> INNER_BITS) & _INNER_MASK) << LEAF_BITS),
-                    key[2] + (((slot >> (2 * INNER_BITS)) & _INNER_MASK) << LEAF_BITS),
-                )
-            )
-            leaf_indices.append(leaf_set)
-    if pos < size:
-        log.debug("%s: ignoring %d trailing bytes after the grid body", source, size - pos)
-
-    if cell_blocks:
-        idx = np.concatenate(leaf_indices).astype(np.int64)
-        counts = np.array([a.size for a in leaf_indices], dtype=np.int64)
-        origins = np.repeat(np.array(leaf_origins, dtype=np.int64), counts, axis=0)
-        local = np.stack(
-            (idx & _LEAF_MASK, (idx >> LEAF_BITS) & _LEAF_MASK, idx >> (2 * LEAF_BITS)), axis=1
-        )
-        voxels = (origins + local).astype(np.int32)
-        cells = np.concatenate(cell_blocks)
-        logodds = cells["logodds"].astype(np.int32)
-        update_ids = cells["update_id"].astype(np.int32)
-    else:
-        voxels = np.zeros((0, 3), dtype=np.int32)
-        logodds = np.zeros(0, dtype=np.int32)
-        update_ids = np.zeros(0, dtype=np.int32)
+    body = np.frombuffer(buf, dtype=np.uint8)
+    root_keys = np.zeros((n_roots, 3), dtype=np.int64)
+    status = np.zeros(6, dtype=np.int64)
+    empty_voxels = np.zeros((0, 3), dtype=np.int32)
+    empty_values = np.zeros(0, dtype=np.int32)
+    n_cells = _kernels.bonxai_unpack(
+        body, pos, n_roots, empty_voxels, empty_values, empty_values, root_keys, status
+    )
+    if n_cells < 0:
+        raise _unpack_error(source, status, root_keys, size)
+    _check_unique_roots(source, root_keys, pos)
+    voxels = np.zeros((n_cells, 3), dtype=np.int32)
+    logodds = np.zeros(n_cells, dtype=np.int32)
+    update_ids = np.zeros(n_cells, dtype=np.int32)
+    _kernels.bonxai_unpack(body, pos, n_roots, voxels, logodds, update_ids, root_keys, status)
+    if int(status[1]) < size:
+        log.debug("%s: ignoring %d trailing bytes after the grid body", source, size - status[1])
     return DecodedCells(
         resolution=resolution,
         inner_bits=inner_bits,

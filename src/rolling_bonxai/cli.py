@@ -253,7 +253,7 @@ def demo(
     out: Annotated[
         Path, typer.Option(help="Output folder; the chunk store is <out>/chunks (wiped first).")
     ] = Path("rolling_bonxai_demo"),
-    resolution: Annotated[float, typer.Option(help="Voxel edge length, metres.", min=0.001)] = 0.1,
+    resolution: Annotated[float, typer.Option(help="Voxel edge length, metres.", min=0.001)] = 0.2,
     chunk_size: Annotated[
         float, typer.Option(help="Chunk edge length, metres (a whole number of voxels).")
     ] = 8.0,

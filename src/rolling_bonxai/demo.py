@@ -336,7 +336,7 @@ class DemoConfig:
     """
 
     out_dir: Path = Path("rolling_bonxai_demo")
-    resolution_m: float = 0.1
+    resolution_m: float = 0.2
     chunk_size_m: float = 8.0
     radius: int = 2
     rows: int = 16

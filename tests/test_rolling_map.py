@@ -266,3 +266,22 @@ def test_points_outside_the_height_band_are_ignored() -> None:
         stats = rm.insert_point_cloud([[1.0, 0.0, 0.0], [1.0, 0.0, 2.0]], (0.0, 0.0, 0.0))
         assert stats.points_outside_z == 1
         assert rm.occupied_voxels().shape[0] == 1
+
+
+def test_temporal_policy_never_sets_aside_a_chunk_still_being_saved(store_root: Path) -> None:
+    now = [1_800_000_000_000_000_000]
+    params = rolling_params(store_root, policy="temporal")
+    params = params.with_overrides(**{"rolling.loading_policy.temporal.max_age_s": 60})
+    with RollingOccupancyMap(params, clock_ns=lambda: now[0]) as rm:
+        map_ring(rm, 0.0)
+    now[0] += 61 * 10**9  # everything on disk is stale now
+    with RollingOccupancyMap(params, clock_ns=lambda: now[0]) as rm:
+        map_ring(rm, 0.0, seed=9)  # fresh chunks replace the stale ones, then get new data
+        fresh = as_dict(*rm.cells())
+        for _ in range(3):
+            move(rm, 40.0)
+            while rm.stats().evicting_chunks:
+                move(rm, 40.0)
+            move(rm, 0.0)  # back at once: the new data may still be on its way to disk
+            rm.wait_for_loads(timeout_s=30)
+            assert as_dict(*rm.cells()) == fresh

@@ -401,11 +401,7 @@ class RollingOccupancyMap:
                 self._active[key] = _ChunkState(dirty=self._evicting.pop(key), origin="memory")
                 continue
             if self._io is not None and self._io.on_disk(key):
-                if (
-                    self._store is not None
-                    and self._store.contains(key)
-                    and self._policy.is_stale(key, ctx)
-                ):
+                if self._is_stale_on_disk(key, ctx):
                     self._io.set_aside(key, "stale")
                     self._active[key] = _ChunkState(origin="stale")
                     created += 1
@@ -418,6 +414,16 @@ class RollingOccupancyMap:
                 self._active[key] = _ChunkState(origin="new")
                 created += 1
         return created, evicted, requested
+
+    def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
+        """The temporal policy's "too old", judged on the file on disk.
+
+        A chunk with a snapshot still on its way to disk is never stale: its file's stamp
+        stays old until the write lands.
+        """
+        if self._io is None or self._store is None or not self._store.contains(key):
+            return False
+        return self._io.snapshot(key) is None and self._policy.is_stale(key, ctx)
 
     def _evict(self, keys: list[ChunkKey]) -> int:
         """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
@@ -631,6 +637,15 @@ class RollingOccupancyMap:
             self._closed = True
             if self._io is not None:
                 self._io.close()
+
+    def __del__(self) -> None:
+        dirty = sum(1 for state in getattr(self, "_active", {}).values() if state.dirty)
+        if not getattr(self, "_closed", True) and dirty:
+            log.warning(
+                "RollingOccupancyMap dropped without close(): %d dirty chunks were not saved; "
+                "use it as a context manager or call close()",
+                dirty,
+            )
 
     def _check_open(self) -> None:
         if self._closed:

@@ -17,7 +17,8 @@ from typer.testing import CliRunner
 
 from rolling_bonxai.cli import app, main
 from rolling_bonxai.config import RollingParams, dump_params, load_params
-from rolling_bonxai.demo import DEMO_MARKER, export_ply, inspect_chunks
+from rolling_bonxai.demo import DEMO_MARKER
+from rolling_bonxai.folder_tools import export_ply, inspect_chunks
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.storage.filesystem import FileChunkStore
 

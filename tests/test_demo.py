@@ -16,7 +16,8 @@ import pytest
 from typer.testing import CliRunner
 
 from rolling_bonxai.cli import app
-from rolling_bonxai.demo import DEMO_MARKER, inspect_chunks
+from rolling_bonxai.demo import DEMO_MARKER
+from rolling_bonxai.folder_tools import inspect_chunks
 from rolling_bonxai.grid.bonxai_format import decode_cells
 
 # a small lidar and a coarse grid keep the runs short (a few seconds each)

@@ -462,7 +462,7 @@ def inspect(
     """
     from rich.table import Table
 
-    from rolling_bonxai.demo import inspect_chunks
+    from rolling_bonxai.folder_tools import inspect_chunks
 
     console = _stdout()
     with _mapped_errors():
@@ -531,7 +531,7 @@ def export(
     Open the file in any point cloud viewer (CloudCompare, MeshLab, Open3D). Unreadable chunk
     files are skipped with a warning.
     """
-    from rolling_bonxai.demo import export_ply
+    from rolling_bonxai.folder_tools import export_ply
 
     console = _stdout()
     with _mapped_errors():

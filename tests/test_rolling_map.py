@@ -285,3 +285,29 @@ def test_temporal_policy_never_sets_aside_a_chunk_still_being_saved(store_root: 
             move(rm, 0.0)  # back at once: the new data may still be on its way to disk
             rm.wait_for_loads(timeout_s=30)
             assert as_dict(*rm.cells()) == fresh
+
+
+def test_a_failed_read_is_retried_and_never_replaced_by_an_empty_chunk(store_root: Path) -> None:
+    import time
+
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        map_ring(rm, 0.0)
+        before = as_dict(*rm.cells())
+    store = FileChunkStore(store_root)
+    victim = max(store.keys(), key=lambda k: len(decode_cells(store.read(k, 0)).logodds))
+    path = store.chunk_path(victim)
+    kept = path.with_name("kept.bin")
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        path.rename(kept)
+        path.mkdir()  # a real read error (EISDIR) that is not the file's fault
+        move(rm, 0.0)
+        rm.wait_for_loads(timeout_s=30)
+        assert victim not in rm.active_chunks()  # not started empty over the good file
+        assert rm.stats().corrupt_chunks == 0
+        path.rmdir()
+        kept.rename(path)
+        time.sleep(1.1)
+        move(rm, 0.05)  # any insert retries once the pause is over
+        rm.wait_for_loads(timeout_s=30)
+        assert victim in rm.active_chunks()
+        assert as_dict(*rm.cells()) == before

@@ -274,8 +274,8 @@ class ChunkIO:
     Args:
         store: The chunk store (thread-safe).
         coordinate_system: Gives the configured resolution and each chunk's voxel bounds.
-        num_load_threads: Load workers, >= 1 (``rolling.io.num_load_threads``).
-        num_save_threads: Save workers, >= 1 (``rolling.io.num_save_threads``).
+        num_load_threads: Load workers, >= 1 (``rolling.asyncio.num_load_threads``).
+        num_save_threads: Save workers, >= 1 (``rolling.asyncio.num_save_threads``).
         clock_ns: Wall clock in ns since the Unix epoch, called by the workers for the
             ``.timestamp`` fields and quarantine names.
 

@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 _REFERENCE_PRIORITY = 2.0  # the robot's own chunk loads before everything else
 _MAX_SEARCH_RADIUS = 16
+_RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
 _MAINTENANCE_SHARE = 0.25  # load merging and eviction work per scan, share of the update time
 
 
@@ -229,6 +230,7 @@ class RollingOccupancyMap:
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
         self._ready: list[LoadResult] = []  # finished loads not merged yet
+        self._retry_at: dict[ChunkKey, float] = {}  # failed reads: monotonic time to ask again
         self._last_integrate_s = 0.0
         self._counters = _Counters()
         self._closed = False
@@ -294,7 +296,7 @@ class RollingOccupancyMap:
         return sorted(self._active)
 
     def dirty_chunks(self) -> list[ChunkKey]:
-        """Active chunks changed since they were loaded or saved, sorted."""
+        """Active chunks an update touched since they were loaded or saved, sorted."""
         return sorted(k for k, s in self._active.items() if s.dirty)
 
     def pending_chunks(self) -> list[ChunkKey]:
@@ -325,6 +327,7 @@ class RollingOccupancyMap:
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
 
         loaded = self._merge_finished_loads()
+        self._retry_failed_loads()
         moved = self._transitions.update(sensor)
         created = evicted = requested = 0
         if moved:
@@ -482,6 +485,19 @@ class RollingOccupancyMap:
             merged += self._promote(result)
         return merged
 
+    def _retry_failed_loads(self) -> None:
+        """Request again the wanted chunks whose read failed, once their pause is over."""
+        if not self._retry_at or self._io is None:
+            return
+        now = time.monotonic()
+        for key, when in list(self._retry_at.items()):
+            if key not in self._wanted or key in self._active:
+                del self._retry_at[key]
+            elif when <= now and key not in self._pending:
+                del self._retry_at[key]
+                self._io.request_load(key, _REFERENCE_PRIORITY)
+                self._pending.add(key)
+
     def _promote(self, result: LoadResult) -> int:
         key = result.key
         if result.error is not None:
@@ -496,8 +512,11 @@ class RollingOccupancyMap:
                 self._active[key] = _ChunkState(origin="corrupt")
                 return 1
             # A transient read error: do not activate (an empty chunk would later be saved
-            # over the good file); it is requested again at the next transition.
-            log.error("could not read chunk %s: %s", key, result.error)
+            # over the good file); ask again after a pause while it is still wanted.
+            log.error(
+                "could not read chunk %s (retrying in %.0f s): %s", key, _RETRY_S, result.error
+            )
+            self._retry_at[key] = time.monotonic() + _RETRY_S
             return 0
         cells = result.cells if result.cells is not None else ChunkCells.empty()
         if cells.voxels.shape[0]:
@@ -524,11 +543,17 @@ class RollingOccupancyMap:
 
     # ------------------------------------------------------------------ queries
     def is_occupied(self, points: ArrayLike) -> NDArray[np.bool_]:
-        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory."""
+        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory.
+
+        "In memory" covers the active chunks and those deactivated but not yet taken out.
+        """
         return self._map.is_occupied(points)
 
     def is_free(self, points: ArrayLike) -> NDArray[np.bool_]:
-        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory."""
+        """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory.
+
+        "In memory" covers the active chunks and those deactivated but not yet taken out.
+        """
         return self._map.is_free(points)
 
     def is_unknown(self, points: ArrayLike) -> NDArray[np.bool_]:
@@ -540,11 +565,11 @@ class RollingOccupancyMap:
         return self._map.logodds_at(voxels)
 
     def occupied_voxels(self) -> NDArray[np.int32]:
-        """(K, 3) int32 occupied voxels of all active chunks (each voxel once)."""
+        """(K, 3) int32 occupied voxels of every chunk in memory (each voxel once)."""
         return self._map.occupied_voxels()
 
     def free_voxels(self) -> NDArray[np.int32]:
-        """(K, 3) int32 free voxels of all active chunks."""
+        """(K, 3) int32 free voxels of every chunk in memory."""
         return self._map.free_voxels()
 
     def cells(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:

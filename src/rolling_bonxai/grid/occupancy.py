@@ -124,7 +124,7 @@ class OccupancyMap:
 
     # --------------------------------------------------------------- conversions
     def voxel_from_point(self, points: ArrayLike) -> NDArray[np.int32]:
-        """(N, 3) int32 voxel index of each (N, 3) point (metres): floor(p / resolution)."""
+        """(N, 3) int32 voxel index of each (N, 3) point (metres): floor(p * (1 / resolution))."""
         return voxels_from_points(as_points(points), self._inv_resolution)
 
     def point_from_voxel(self, voxels: ArrayLike) -> NDArray[np.float64]:

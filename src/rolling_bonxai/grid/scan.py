@@ -57,7 +57,8 @@ class ChunkFilter:
 
     Chunk c (per axis) owns voxels [c*n - offset, (c+1)*n - offset). ``active`` is a dense
     lookup table of chunks starting at chunk ``lut_lo``; ``dirty`` receives a 1 for every
-    chunk whose cells changed.
+    chunk an update touched (conservative: a ray through cells already at the clamp
+    counts, so a chunk may be saved once more than strictly needed).
     """
 
     voxels_per_chunk: int
@@ -70,7 +71,7 @@ class ChunkFilter:
         self.dirty = np.zeros_like(self.active)
 
     def dirty_chunks(self) -> list[tuple[int, int, int]]:
-        """Chunk keys whose cells changed."""
+        """Chunk keys an update touched."""
         return [
             (int(i + self.lut_lo[0]), int(j + self.lut_lo[1]), int(m + self.lut_lo[2]))
             for i, j, m in np.argwhere(self.dirty)

@@ -2,7 +2,8 @@
 
 Cells live in 8^3 blocks (Bonxai's leaves) found through an open-addressing hash table of
 block coordinates; any int32 voxel index works and memory is spent only on observed space.
-Each cell costs 4 bytes of log-odds plus 2 bits of masks (exists, touched-in-this-scan).
+Each cell costs 4 bytes of log-odds plus 3 bits of masks (exists; touched and endpoint in
+the current scan), about 4.4 bytes per allocated voxel slot with the block's bookkeeping.
 The kernels are in ``_kernels.py``; this class owns the arrays, grows them and checks the
 arguments once.
 

@@ -222,6 +222,53 @@ def _chunk_active(
     return active[i0, i1, i2] != 0, i0, i1, i2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _ray_step(
+    x: Int,
+    y: Int,
+    z: Int,
+    ex: Int,
+    ey: Int,
+    ez: Int,
+    dx: Int,
+    dy: Int,
+    dz: Int,
+    sx: Int,
+    sy: Int,
+    sz: Int,
+    n_steps: Int,
+) -> tuple[Int, Int, Int, Int, Int, Int]:
+    """One step of the original's integer ray walk (C §2.6): position and error terms."""
+    ex += dx
+    ey += dy
+    ez += dz
+    if 2 * ex >= n_steps:
+        x += sx
+        ex -= n_steps
+    if 2 * ey >= n_steps:
+        y += sy
+        ey -= n_steps
+    if 2 * ez >= n_steps:
+        z += sz
+        ez -= n_steps
+    return x, y, z, ex, ey, ez  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _enter_chunk(
+    x: Int, y: Int, z: Int, chunk_n: Int, chunk_offset: Int, active: np.ndarray, lut_lo: np.ndarray
+) -> tuple[Int, Int, Int, bool, Int, Int, Int]:
+    """Chunk of voxel (x, y, z): its lowest voxel per axis, whether it is active, LUT index."""
+    c0 = (x + chunk_offset) // chunk_n
+    c1 = (y + chunk_offset) // chunk_n
+    c2 = (z + chunk_offset) // chunk_n
+    is_active, d0, d1, d2 = _chunk_active(c0, c1, c2, active, lut_lo)
+    lo0 = c0 * chunk_n - chunk_offset
+    lo1 = c1 * chunk_n - chunk_offset
+    lo2 = c2 * chunk_n - chunk_offset
+    return lo0, lo1, lo2, is_active, d0, d1, d2
+
+
 _DEBRUIJN64 = np.array(
     [
         0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4,
@@ -341,16 +388,10 @@ def insert_scan(
             z = np.int64(endpoints[i, 2])
             if use_filter:
                 if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
-                    c0 = (x + chunk_offset) // chunk_n
-                    c1 = (y + chunk_offset) // chunk_n
-                    c2 = (z + chunk_offset) // chunk_n
-                    clo0 = c0 * chunk_n - chunk_offset
-                    clo1 = c1 * chunk_n - chunk_offset
-                    clo2 = c2 * chunk_n - chunk_offset
-                    chi0 = clo0 + chunk_n
-                    chi1 = clo1 + chunk_n
-                    chi2 = clo2 + chunk_n
-                    c_active, d0, d1, d2 = _chunk_active(c0, c1, c2, active, lut_lo)
+                    clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                        x, y, z, chunk_n, chunk_offset, active, lut_lo
+                    )
+                    chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
                 if not c_active:
                     dropped += 1
                     ray_todo[i] = RAY_CAST
@@ -430,30 +471,15 @@ def insert_scan(
             b = -1
             for step in range(n_steps):
                 if step > 0:
-                    ex_err += dx
-                    ey_err += dy
-                    ez_err += dz
-                    if 2 * ex_err >= n_steps:
-                        x += sx
-                        ex_err -= n_steps
-                    if 2 * ey_err >= n_steps:
-                        y += sy
-                        ey_err -= n_steps
-                    if 2 * ez_err >= n_steps:
-                        z += sz
-                        ez_err -= n_steps
+                    x, y, z, ex_err, ey_err, ez_err = _ray_step(
+                        x, y, z, ex_err, ey_err, ez_err, dx, dy, dz, sx, sy, sz, n_steps
+                    )
                 if use_filter:
                     if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
-                        c0 = (x + chunk_offset) // chunk_n
-                        c1 = (y + chunk_offset) // chunk_n
-                        c2 = (z + chunk_offset) // chunk_n
-                        clo0 = c0 * chunk_n - chunk_offset
-                        clo1 = c1 * chunk_n - chunk_offset
-                        clo2 = c2 * chunk_n - chunk_offset
-                        chi0 = clo0 + chunk_n
-                        chi1 = clo1 + chunk_n
-                        chi2 = clo2 + chunk_n
-                        c_active, d0, d1, d2 = _chunk_active(c0, c1, c2, active, lut_lo)
+                        clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                            x, y, z, chunk_n, chunk_offset, active, lut_lo
+                        )
+                        chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
                     if not c_active:
                         continue
                 bx = x >> 3
@@ -733,18 +759,7 @@ def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
     ez = np.int64(0)
     for step in range(n_steps):
         if step > 0:
-            ex += dx
-            ey += dy
-            ez += dz
-            if 2 * ex >= n_steps:
-                x += sx
-                ex -= n_steps
-            if 2 * ey >= n_steps:
-                y += sy
-                ey -= n_steps
-            if 2 * ez >= n_steps:
-                z += sz
-                ez -= n_steps
+            x, y, z, ex, ey, ez = _ray_step(x, y, z, ex, ey, ez, dx, dy, dz, sx, sy, sz, n_steps)
         out[step, 0] = x
         out[step, 1] = y
         out[step, 2] = z

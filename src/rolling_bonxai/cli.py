@@ -11,7 +11,7 @@ an exit code; heavy imports happen inside the commands so ``--help`` is instant.
 
 Stopping: the first SIGINT or SIGTERM asks the run to stop at the next scan boundary (the map
 is then closed, which saves every dirty chunk); a second one raises ``KeyboardInterrupt`` at
-once.
+once (the map is still closed on the way out, which saves what it holds).
 """
 
 from __future__ import annotations
@@ -322,7 +322,10 @@ def demo(
                         should_stop=stop.requested,
                     )
             except KeyboardInterrupt:
-                err.print("interrupted twice: stopped without waiting", highlight=False)
+                err.print(
+                    "interrupted twice: stopped at once; chunks in memory were saved on the way out",
+                    highlight=False,
+                )
                 raise typer.Exit(stop.exit_code) from None
     summary = result.summary
     if summary.interrupted:
@@ -427,7 +430,10 @@ def replay(
                         should_stop=stop.requested,
                     )
             except KeyboardInterrupt:
-                err.print("interrupted twice: stopped without waiting", highlight=False)
+                err.print(
+                    "interrupted twice: stopped at once; chunks in memory were saved on the way out",
+                    highlight=False,
+                )
                 raise typer.Exit(stop.exit_code) from None
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)

@@ -323,7 +323,7 @@ def demo(
                     )
             except KeyboardInterrupt:
                 err.print(
-                    "interrupted twice: stopped at once; chunks in memory were saved on the way out",
+                    "interrupted twice: stopped at once; what was in memory was saved",
                     highlight=False,
                 )
                 raise typer.Exit(stop.exit_code) from None
@@ -431,7 +431,7 @@ def replay(
                     )
             except KeyboardInterrupt:
                 err.print(
-                    "interrupted twice: stopped at once; chunks in memory were saved on the way out",
+                    "interrupted twice: stopped at once; what was in memory was saved",
                     highlight=False,
                 )
                 raise typer.Exit(stop.exit_code) from None

@@ -168,15 +168,6 @@ def test_second_run_compiles_nothing_new(cache_runs: CacheRuns) -> None:
     assert second["occupied_before"] and second["occupied_after"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "library bug: grid/warmup.py never runs take_box_ordered (eviction, mapping "
-        "thread), count_outside_box (submit_save, mapping thread), bonxai_layout/bonxai_pack "
-        "(save worker) or bonxai_unpack (load worker), so a node's first transition compiles "
-        "them (~5 s cold)"
-    ),
-)
 def test_warmup_compiles_every_kernel_the_rolling_map_uses(cache_runs: CacheRuns) -> None:
     first = cache_runs.first
     missing = sorted(set(first["after_rolling"]) - set(first["after_warmup"]))

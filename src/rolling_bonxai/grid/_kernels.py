@@ -27,7 +27,7 @@ from __future__ import annotations
 from typing import Any, TypeAlias
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 Int: TypeAlias = int | np.integer[Any]
 """Integer scalars: kernels are called with Python ints and numpy integers alike."""
@@ -337,8 +337,9 @@ def insert_scan(
 
     Phase 0 updates endpoint cells at once. Phase 1 walks the rays and only marks the cells
     they pass in the per-scan ``touched`` mask (a cell already marked, e.g. an endpoint, is
-    left alone: one update per cell per scan, hits win). Phase 2 applies the miss update to
-    every marked non-endpoint cell block by block, which keeps the ray walk in cache.
+    left alone: one update per cell per scan, hits win). The caller then runs
+    ``apply_ray_misses`` on the ``progress[2]`` blocks in ``scan_blocks``, which applies the
+    miss update block by block (keeping the ray walk in cache, and parallel).
 
     Args:
         endpoint_mask: (B, 8) uint64 per-scan mask of endpoint cells (scratch).
@@ -357,7 +358,7 @@ def insert_scan(
         counters: (N_COUNTERS,) int64 accumulated statistics.
 
     Returns:
-        True when the scan is fully applied, False when capacity ran short (grow, call again).
+        True when phases 0 and 1 are done, False when capacity ran short (grow, call again).
     """
     n_end = endpoints.shape[0]
     cap_blocks = block_coords.shape[0]
@@ -509,8 +510,34 @@ def insert_scan(
         progress[0] = 2
         progress[1] = 0
 
-    # Phase 2: one miss update for every ray-marked cell, block by block.
-    for j in range(progress[2]):
+    counters[COUNT_DROPPED] += dropped
+    counters[COUNT_CHANGED] += changed
+    counters[COUNT_RAY_VOXELS] += ray_voxels
+    return True
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def apply_ray_misses(
+    scan_blocks: np.ndarray,
+    n_scan_blocks: Int,
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    mask: np.ndarray,
+    logodds: np.ndarray,
+    miss_logodds: Int,
+    clamp_min: Int,
+) -> tuple[Int, Int]:
+    """One miss update for every ray-marked, non-endpoint cell of the scan's blocks.
+
+    Blocks are independent, so they are shared out between threads; the result does not
+    depend on the thread count.
+
+    Returns:
+        (cells created, cells created or changed).
+    """
+    created = 0
+    changed = 0
+    for j in prange(n_scan_blocks):
         b = scan_blocks[j]
         for w in range(MASK_WORDS):
             bits = touched[b, w] & ~endpoint_mask[b, w]
@@ -523,20 +550,16 @@ def insert_scan(
                 bits &= bits - np.uint64(1)
                 ci = w * 64 + k
                 bit = np.uint64(1) << np.uint64(k)
-                old = 0 if (new_cells & bit) else logodds[b, ci]
+                fresh = (new_cells & bit) != 0
+                old = 0 if fresh else logodds[b, ci]
                 new = max(old + miss_logodds, clamp_min)
                 logodds[b, ci] = new
-                if new != old or (new_cells & bit):
+                if fresh:
+                    created += 1
                     changed += 1
-            while new_cells:
-                new_cells &= new_cells - np.uint64(1)
-                meta[META_CELLS] += 1
-    progress[0] = 3
-    progress[2] = 0
-    counters[COUNT_DROPPED] += dropped
-    counters[COUNT_CHANGED] += changed
-    counters[COUNT_RAY_VOXELS] += ray_voxels
-    return True
+                elif new != old:
+                    changed += 1
+    return created, changed
 
 
 @njit(cache=True, nogil=True)

@@ -196,6 +196,19 @@ def apply_scan(
         counters,
     ):
         grid.grow(_blocks_wanted(scan, int(progress[1])))
+    touched, endpoint_mask, mask, logodds = grid.apply_arrays
+    created, changed = k.apply_ray_misses(
+        grid.scan_scratch[1],
+        int(progress[2]),
+        touched,
+        endpoint_mask,
+        mask,
+        logodds,
+        options.miss_logodds,
+        options.clamp_min_logodds,
+    )
+    grid.add_cells(int(created))
+    counters[k.COUNT_CHANGED] += changed
     return ScanResult(
         dropped_points=int(counters[k.COUNT_DROPPED]),
         changed_cells=int(counters[k.COUNT_CHANGED]),

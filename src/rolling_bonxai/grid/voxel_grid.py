@@ -126,6 +126,17 @@ class VoxelGrid:
         """(endpoint_mask, scan_blocks) scratch arrays of ``insert_scan``."""
         return self._endpoint_mask, self._scan_blocks
 
+    @property
+    def apply_arrays(
+        self,
+    ) -> tuple[NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint64], NDArray[np.int32]]:
+        """(touched, endpoint_mask, mask, logodds) for ``apply_ray_misses``."""
+        return self._touched, self._endpoint_mask, self._mask, self._logodds
+
+    def add_cells(self, count: int) -> None:
+        """Account for ``count`` cells a kernel created outside ``meta``."""
+        self._meta[k.META_CELLS] += count
+
     def grow(self, extra_blocks: int) -> None:
         """Make room for at least ``extra_blocks`` more blocks (amortised geometric growth)."""
         needed = self.block_count + int(extra_blocks)

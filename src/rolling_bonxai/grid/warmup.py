@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
+from rolling_bonxai.grid import _kernels
+from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.grid.rays import ray_voxels
 from rolling_bonxai.grid.scan import ChunkFilter
@@ -11,8 +14,20 @@ from rolling_bonxai.grid.scan import ChunkFilter
 __all__ = ["warmup"]
 
 
+def _frozen(array: NDArray[np.int32]) -> NDArray[np.int32]:
+    """A read-only copy: numba compiles read-only arrays separately, and snapshots are."""
+    copy = array.copy()
+    copy.flags.writeable = False
+    return copy
+
+
 def warmup() -> None:
-    """Run every kernel once on a tiny input so later calls do not pay for compilation."""
+    """Run every kernel once on a tiny input so later calls do not pay for compilation.
+
+    Covers the scan update (with and without the chunk filter), queries, extraction,
+    eviction, the Bonxai encoder and decoder, for writable and read-only inputs alike (the
+    I/O workers hand read-only arrays around).
+    """
     points = np.array([[1.0, 0.2, 0.1], [0.1, 3.0, 0.2], [9.0, 0.0, 0.0]])
     occupancy = OccupancyMap(0.5)
     occupancy.insert_point_cloud(points, (0.0, 0.0, 0.0), 5.0)
@@ -25,6 +40,13 @@ def warmup() -> None:
     occupancy.insert_point_cloud(points, (0.0, 0.0, 0.0), 5.0, chunk_filter=chunk_filter)
     occupancy.is_occupied(points)
     voxels, values = occupancy.cells()
-    occupancy.set_cells(voxels, values)
+    for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
+        occupancy.set_cells(v, x)
+        _kernels.count_outside_box(v, np.zeros(3, np.int64), np.full(3, 4, np.int64))
+        for data in (encode_cells(v, x, 0.5), bytearray(encode_cells(v[::-1], x[::-1], 0.5))):
+            decode_cells(data)
+    lo, hi = np.array([-4, -4, -4]), np.array([4, 4, 4])
+    occupancy.grid.take_box(lo, hi, remove=False)
+    occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.grid.clear_box(np.array([0, 0, 0]), np.array([2, 2, 2]))
     ray_voxels((0, 0, 0), (3, 1, 0))

@@ -237,7 +237,7 @@ def _ray_step(
     sy: Int,
     sz: Int,
     n_steps: Int,
-) -> tuple[Int, Int, Int, Int, Int, Int]:
+) -> tuple[Any, Any, Any, Any, Any, Any]:
     """One step of the original's integer ray walk (C §2.6): position and error terms."""
     ex += dx
     ey += dy
@@ -257,7 +257,7 @@ def _ray_step(
 @njit(cache=True, nogil=True, inline="always")
 def _enter_chunk(
     x: Int, y: Int, z: Int, chunk_n: Int, chunk_offset: Int, active: np.ndarray, lut_lo: np.ndarray
-) -> tuple[Int, Int, Int, bool, Int, Int, Int]:
+) -> tuple[Any, Any, Any, bool, Any, Any, Any]:
     """Chunk of voxel (x, y, z): its lowest voxel per axis, whether it is active, LUT index."""
     c0 = (x + chunk_offset) // chunk_n
     c1 = (y + chunk_offset) // chunk_n

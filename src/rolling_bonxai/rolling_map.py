@@ -75,7 +75,7 @@ class UpdateStats:
         loads_requested: chunk loads queued.
         duration_s: wall time of the call, seconds.
         integrate_s: of which the occupancy update itself, seconds.
-        maintenance_s: of which merging loads, window changes and eviction work, seconds.
+        maintenance_s: the rest: merging loads, window changes and eviction work, seconds.
     """
 
     points_in: int
@@ -131,6 +131,20 @@ class _Counters:
     nonfinite_points: int = 0
     scans: int = 0
     extra: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class _Integrated:
+    dropped_points: int
+    changed_cells: int
+    nonfinite_points: int
+
+
+def _check_origin(origin: ArrayLike) -> NDArray[np.float64]:
+    sensor = np.asarray(origin, dtype=np.float64).reshape(-1)
+    if sensor.shape != (3,) or not np.all(np.isfinite(sensor)):
+        raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
+    return sensor
 
 
 class _StoreMetadata(Mapping[ChunkKey, ChunkTimestamp]):
@@ -321,36 +335,22 @@ class RollingOccupancyMap:
         self._check_open()
         started = time.perf_counter()
         cloud, n_in, n_outside_z = self._filter_height(points)
-        sensor = np.asarray(origin, dtype=np.float64).reshape(-1)
-        if sensor.shape != (3,) or not np.all(np.isfinite(sensor)):
-            raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
+        sensor = _check_origin(origin)
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
 
         loaded = self._merge_finished_loads()
         self._retry_failed_loads()
         moved = self._transitions.update(sensor)
-        created = evicted = requested = 0
-        if moved:
-            created, evicted, requested = self._update_window(sensor)
-        chunk_filter = self._chunk_filter()
+        created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
         integrate_started = time.perf_counter()
-        self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
-        integrate_s = time.perf_counter() - integrate_started
-        self._last_integrate_s = integrate_s
-        result = self._map.last_result
-        assert result is not None
-        for key in chunk_filter.dirty_chunks():
-            self._active[key].dirty = True
-        evict_started = time.perf_counter()
-        self._drain_evictions(_MAINTENANCE_SHARE * integrate_s)
-        finished = time.perf_counter()
-        nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
-        self._counters.nonfinite_points = self._map.dropped_nonfinite_points
-        self._counters.dropped_points += result.dropped_points
-        self._counters.scans += 1
+        result = self._integrate(cloud, sensor, range_m)
+        self._last_integrate_s = time.perf_counter() - integrate_started
+        self._drain_evictions(_MAINTENANCE_SHARE * self._last_integrate_s)
+
+        duration_s = time.perf_counter() - started
         return UpdateStats(
             points_in=n_in,
-            points_nonfinite=nonfinite,
+            points_nonfinite=result.nonfinite_points,
             points_outside_z=n_outside_z,
             dropped_points=result.dropped_points,
             changed_cells=result.changed_cells,
@@ -359,10 +359,26 @@ class RollingOccupancyMap:
             chunks_created=created,
             chunks_evicted=evicted,
             loads_requested=requested,
-            duration_s=finished - started,
-            integrate_s=integrate_s,
-            maintenance_s=(integrate_started - started) + (finished - evict_started),
+            duration_s=duration_s,
+            integrate_s=self._last_integrate_s,
+            maintenance_s=duration_s - self._last_integrate_s,
         )
+
+    def _integrate(
+        self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
+    ) -> _Integrated:
+        """Update every active chunk with one scan and mark the chunks it touched dirty."""
+        chunk_filter = self._chunk_filter()
+        self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
+        result = self._map.last_result
+        assert result is not None
+        for key in chunk_filter.dirty_chunks():
+            self._active[key].dirty = True
+        nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
+        self._counters.nonfinite_points = self._map.dropped_nonfinite_points
+        self._counters.dropped_points += result.dropped_points
+        self._counters.scans += 1
+        return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
         """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""

@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rolling_bonxai.config import RollingParams
+
+
+def _shared_folder() -> Path:
+    """The read-only ``shared/`` folder beside the repository (internal data, seed files).
+
+    ``ROLLING_BONXAI_SHARED`` overrides it; tests that need it skip when it is absent.
+    """
+    override = os.environ.get("ROLLING_BONXAI_SHARED")
+    candidates = [Path(override)] if override else []
+    candidates += [Path(__file__).resolve().parents[2] / "shared", Path("/work/shared")]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+SHARED = _shared_folder()
 
 
 def rolling_params(

@@ -21,6 +21,7 @@ from rolling_bonxai.demo import DEMO_MARKER
 from rolling_bonxai.folder_tools import export_ply, inspect_chunks
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.storage.filesystem import FileChunkStore
+from tests.conftest import SHARED
 
 runner = CliRunner()
 
@@ -186,7 +187,7 @@ def test_inspect_missing_folder_exit_2(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 # replay on the internal HKU Livox Avia data (read in place, never copied; skipped without it)
 
-HKU_LOOP = Path("/work/shared/data/hku_avia_loop")
+HKU_LOOP = SHARED / "data" / "hku_avia_loop"
 needs_hku = pytest.mark.skipif(not (HKU_LOOP / "Scans").is_dir(), reason="internal dataset absent")
 
 

@@ -26,9 +26,10 @@ from rolling_bonxai.config import (
     params_to_dict,
 )
 from rolling_bonxai.errors import ConfigError
+from tests.conftest import SHARED
 
-SHIPPED_YAML = Path("/work/shared/seed/rolling_bonxai_params.yaml")
-ORIGINAL_README = Path("/work/shared/seed/ORIGINAL_README.md")
+SHIPPED_YAML = SHARED / "seed" / "rolling_bonxai_params.yaml"
+ORIGINAL_README = SHARED / "seed" / "ORIGINAL_README.md"
 
 # The original README's parameter tables, transcribed by hand.
 README_DEFAULTS: dict[str, object] = {

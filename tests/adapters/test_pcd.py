@@ -15,10 +15,9 @@ from rolling_bonxai.adapters import (
     read_pcd_header,
 )
 from rolling_bonxai.types import FloatArray
+from tests.conftest import SHARED
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "hku_avia_main_building"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data/hku_avia_main_building")
+DATA = SHARED / "data" / "hku_avia_main_building"
 
 
 def _header(n: int, data: str, fields: str = "x y z intensity", size: str = "4 4 4 4",

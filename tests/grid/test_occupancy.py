@@ -4,10 +4,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rolling_bonxai.grid import OccupancyMap, OccupancyOptions
+from rolling_bonxai.grid import scan as scan_module
 from tests.grid import oracle
 
 OPTIONS = OccupancyOptions()
@@ -225,7 +226,19 @@ def test_grid_growth_and_block_removal_keep_the_table_consistent() -> None:
 point = st.tuples(*[st.floats(-3.0, 3.0, allow_nan=False, width=64)] * 3)
 
 
-@settings(max_examples=60, deadline=None)
+@pytest.fixture(params=["serial", "two_threads"])
+def marking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test with the serial ray marking and with the two-thread marking forced on."""
+    if request.param == "two_threads":
+        monkeypatch.setattr(scan_module, "_PARALLEL_MIN_RAYS", 1)
+    else:
+        monkeypatch.setattr(scan_module, "_PARALLEL_MIN_RAYS", 2**62)
+    return str(request.param)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(
     scans=st.lists(st.lists(point, min_size=0, max_size=25), min_size=1, max_size=4),
     origin=point,
@@ -233,6 +246,7 @@ point = st.tuples(*[st.floats(-3.0, 3.0, allow_nan=False, width=64)] * 3)
     resolution=st.sampled_from([0.05, 0.1, 0.3, 0.25]),
 )
 def test_kernels_match_the_python_oracle_cell_by_cell(
+    marking: str,
     scans: list[list[tuple[float, float, float]]],
     origin: tuple[float, float, float],
     max_range: float,
@@ -246,3 +260,22 @@ def test_kernels_match_the_python_oracle_cell_by_cell(
         oracle.insert(expected, points, origin, max_range, resolution, HIT, MISS, CMIN, CMAX)
     assert cell_dict(m) == expected
     assert m.active_cell_count == len(expected)
+
+
+def test_two_thread_marking_gives_the_serial_result_on_a_large_scan(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(20000, 3))
+    directions /= np.linalg.norm(directions, axis=1)[:, None]
+    points = directions * rng.uniform(0.5, 12.0, (20000, 1))
+    results = []
+    for threshold in (2**62, 1):  # serial, then two threads
+        monkeypatch.setattr(scan_module, "_PARALLEL_MIN_RAYS", threshold)
+        m = OccupancyMap(0.1)
+        for shift in (0.0, 0.3, 0.0):  # cold scan (new blocks), partly warm, fully warm
+            m.insert_point_cloud(points + shift, (0.05, 0.05, 0.05), 10.0)
+        assert m.last_result is not None
+        results.append((cell_dict(m), m.active_cell_count, m.last_result.changed_cells))
+    assert results[0] == results[1]
+    assert results[0][1] > 100_000

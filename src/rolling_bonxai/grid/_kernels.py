@@ -332,6 +332,7 @@ def insert_scan(
     dirty: np.ndarray,
     progress: np.ndarray,
     counters: np.ndarray,
+    endpoints_only: bool,
 ) -> bool:
     """Apply one scan: hit endpoints, then miss endpoints, then free space along every ray.
 
@@ -356,6 +357,8 @@ def insert_scan(
         progress: (3,) int64 [phase, index, len(scan_blocks)]; in: where to resume, out:
             where it stopped.
         counters: (N_COUNTERS,) int64 accumulated statistics.
+        endpoints_only: stop after phase 0 (the rays may then be marked by
+            ``mark_rays_two_way`` before phase 1 handles whatever is left).
 
     Returns:
         True when phases 0 and 1 are done, False when capacity ran short (grow, call again).
@@ -433,6 +436,10 @@ def insert_scan(
         progress[1] = 0
         clo0 = clo1 = clo2 = np.int64(1)
         chi0 = chi1 = chi2 = np.int64(0)
+        if endpoints_only:
+            counters[COUNT_DROPPED] += dropped
+            counters[COUNT_CHANGED] += changed
+            return True
 
     if progress[0] == 1:
         for i in range(progress[1], n_end):
@@ -514,6 +521,189 @@ def insert_scan(
     counters[COUNT_CHANGED] += changed
     counters[COUNT_RAY_VOXELS] += ray_voxels
     return True
+
+
+@njit(cache=True, nogil=True)
+def _mark_rays_range(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    endpoints: np.ndarray,
+    origin: np.ndarray,
+    ray_todo: np.ndarray,
+    start: Int,
+    stop: Int,
+    scan_id: Int,
+    chunk_n: Int,
+    chunk_offset: Int,
+    active: np.ndarray,
+    lut_lo: np.ndarray,
+    dirty: np.ndarray,
+    target: np.ndarray,
+    endpoint_target: np.ndarray,
+    target_scan: np.ndarray,
+    target_blocks: np.ndarray,
+    target_count: np.ndarray,
+) -> Int:
+    """Mark the cells of rays ``start .. stop-1`` in ``target`` without creating blocks.
+
+    A ray that reaches a block that does not exist yet is left as ``RAY_CAST`` for the serial
+    pass (which may create blocks); every completed ray becomes ``RAY_SKIP``. Blocks first
+    marked in this scan have their ``target``/``endpoint_target`` rows reset, their
+    ``target_scan`` set to ``scan_id`` and are appended to ``target_blocks``
+    (``target_count[0]`` of them). Only reads the hash table, so two calls on disjoint
+    ranges with disjoint targets can run at the same time.
+
+    Returns:
+        Voxels visited by the completed rays.
+    """
+    use_filter = chunk_n > 0
+    ox = np.int64(origin[0])
+    oy = np.int64(origin[1])
+    oz = np.int64(origin[2])
+    clo0 = clo1 = clo2 = np.int64(1)
+    chi0 = chi1 = chi2 = np.int64(0)
+    c_active = False
+    d0 = d1 = d2 = 0
+    visited = np.int64(0)
+    for i in range(start, stop):
+        if ray_todo[i] == RAY_SKIP:
+            continue
+        dx = np.int64(endpoints[i, 0]) - ox
+        dy = np.int64(endpoints[i, 1]) - oy
+        dz = np.int64(endpoints[i, 2]) - oz
+        sx = np.int64(1) if dx >= 0 else np.int64(-1)
+        sy = np.int64(1) if dy >= 0 else np.int64(-1)
+        sz = np.int64(1) if dz >= 0 else np.int64(-1)
+        dx = abs(dx)
+        dy = abs(dy)
+        dz = abs(dz)
+        n_steps = max(dx, max(dy, dz))
+        x = ox
+        y = oy
+        z = oz
+        ex_err = np.int64(0)
+        ey_err = np.int64(0)
+        ez_err = np.int64(0)
+        cbx = np.int64(-(2**40))
+        cby = cbz = np.int64(0)
+        b: Int = -1
+        ray_visited = np.int64(0)
+        complete = True
+        for step in range(n_steps):
+            if step > 0:
+                x, y, z, ex_err, ey_err, ez_err = _ray_step(
+                    x, y, z, ex_err, ey_err, ez_err, dx, dy, dz, sx, sy, sz, n_steps
+                )
+            if use_filter:
+                if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
+                    clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                        x, y, z, chunk_n, chunk_offset, active, lut_lo
+                    )
+                    chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
+                if not c_active:
+                    continue
+            bx = x >> 3
+            by = y >> 3
+            bz = z >> 3
+            if bx != cbx or by != cby or bz != cbz:
+                b = _find_block(table, block_coords, bx, by, bz)
+                if b < 0:
+                    complete = False
+                    break
+                cbx = bx
+                cby = by
+                cbz = bz
+                if target_scan[b] != scan_id:
+                    for w in range(MASK_WORDS):
+                        target[b, w] = 0
+                        endpoint_target[b, w] = 0
+                    target_scan[b] = scan_id
+                    target_blocks[target_count[0]] = b
+                    target_count[0] += 1
+            ray_visited += 1
+            ci = _cell_index(x, y, z)
+            word = ci >> 6
+            bit = np.uint64(1) << np.uint64(ci & 63)
+            tw = target[b, word]
+            if not (tw & bit):
+                target[b, word] = tw | bit
+                if use_filter:
+                    dirty[d0, d1, d2] = 1
+        if complete:
+            ray_todo[i] = RAY_SKIP
+            visited += ray_visited
+    return visited
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def mark_rays_two_way(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    endpoints: np.ndarray,
+    origin: np.ndarray,
+    ray_todo: np.ndarray,
+    split: Int,
+    scan_id: Int,
+    chunk_n: Int,
+    chunk_offset: Int,
+    active: np.ndarray,
+    lut_lo: np.ndarray,
+    dirty: np.ndarray,
+    dirty_shadow: np.ndarray,
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    touched_scan: np.ndarray,
+    scan_blocks: np.ndarray,
+    scan_count: np.ndarray,
+    shadow: np.ndarray,
+    shadow_scan: np.ndarray,
+    shadow_blocks: np.ndarray,
+    shadow_count: np.ndarray,
+    visited: np.ndarray,
+) -> None:
+    """Mark rays on two threads: ``0 .. split-1`` into ``touched``, the rest into ``shadow``.
+
+    Neither half creates blocks (rays that need one stay for the serial pass) and each half
+    writes only its own arrays, so the outcome does not depend on timing; ``merge_shadow``
+    then ORs the shadow marks into ``touched``.
+    """
+    n_end = endpoints.shape[0]
+    for half in prange(2):
+        if half == 0:
+            visited[0] = _mark_rays_range(
+                table, block_coords, endpoints, origin, ray_todo, 0, split, scan_id,
+                chunk_n, chunk_offset, active, lut_lo, dirty,
+                touched, endpoint_mask, touched_scan, scan_blocks, scan_count,
+            )  # fmt: skip
+        else:
+            visited[1] = _mark_rays_range(
+                table, block_coords, endpoints, origin, ray_todo, split, n_end, scan_id,
+                chunk_n, chunk_offset, active, lut_lo, dirty_shadow,
+                shadow, shadow, shadow_scan, shadow_blocks, shadow_count,
+            )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def merge_shadow(
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    touched_scan: np.ndarray,
+    scan_blocks: np.ndarray,
+    progress: np.ndarray,
+    shadow: np.ndarray,
+    shadow_blocks: np.ndarray,
+    n_shadow_blocks: Int,
+    scan_id: Int,
+) -> None:
+    """OR the shadow marks of ``mark_rays_two_way`` into ``touched`` (serial, per block)."""
+    for j in range(n_shadow_blocks):
+        b = shadow_blocks[j]
+        if touched_scan[b] != scan_id:
+            _begin_block_scan(
+                b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
+            )
+        for w in range(MASK_WORDS):
+            touched[b, w] |= shadow[b, w]
 
 
 @njit(cache=True, nogil=True, parallel=True)

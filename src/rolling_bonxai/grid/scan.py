@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -27,6 +28,7 @@ __all__ = [
 ]
 
 _INT32_LIMIT = 2.0**31
+_PARALLEL_MIN_RAYS = 4096  # below this, marking rays on two threads does not pay
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,27 +177,48 @@ def apply_scan(
         n, offset = chunk_filter.voxels_per_chunk, chunk_filter.offset
         lut_lo, active, dirty = chunk_filter.lut_lo, chunk_filter.active, chunk_filter.dirty
     endpoints = np.ascontiguousarray(scan.endpoints, dtype=np.int32)
-    while not k.insert_scan(
-        *grid.kernel_arrays,
-        *grid.scan_scratch,
-        endpoints,
-        scan.n_hits,
-        scan.origin,
-        ray_todo,
-        scan_id,
-        options.hit_logodds,
-        options.miss_logodds,
-        options.clamp_min_logodds,
-        options.clamp_max_logodds,
-        n,
-        offset,
-        active,
-        lut_lo,
-        dirty,
-        progress,
-        counters,
-    ):
-        grid.grow(_blocks_wanted(scan, int(progress[1])))
+
+    def run_serial(endpoints_only: bool) -> None:
+        while not k.insert_scan(
+            *grid.kernel_arrays,
+            *grid.scan_scratch,
+            endpoints,
+            scan.n_hits,
+            scan.origin,
+            ray_todo,
+            scan_id,
+            options.hit_logodds,
+            options.miss_logodds,
+            options.clamp_min_logodds,
+            options.clamp_max_logodds,
+            n,
+            offset,
+            active,
+            lut_lo,
+            dirty,
+            progress,
+            counters,
+            endpoints_only,
+        ):
+            grid.grow(_blocks_wanted(scan, int(progress[1])))
+
+    parallel = n_end >= _PARALLEL_MIN_RAYS and numba.get_num_threads() >= 2
+    run_serial(endpoints_only=parallel)
+    if parallel:
+        counters[k.COUNT_RAY_VOXELS] += _mark_rays_in_parallel(
+            grid,
+            endpoints,
+            scan.origin,
+            ray_todo,
+            scan_id,
+            n,
+            offset,
+            active,
+            lut_lo,
+            dirty,
+            progress,
+        )
+        run_serial(endpoints_only=False)  # rays that needed new blocks
     touched, endpoint_mask, mask, logodds = grid.apply_arrays
     created, changed = k.apply_ray_misses(
         grid.scan_scratch[1],
@@ -214,6 +237,43 @@ def apply_scan(
         changed_cells=int(counters[k.COUNT_CHANGED]),
         ray_voxels=int(counters[k.COUNT_RAY_VOXELS]),
     )
+
+
+def _mark_rays_in_parallel(
+    grid: VoxelGrid,
+    endpoints: NDArray[np.int32],
+    origin: NDArray[np.int32],
+    ray_todo: NDArray[np.uint8],
+    scan_id: int,
+    n: int,
+    offset: int,
+    active: NDArray[np.uint8],
+    lut_lo: NDArray[np.int64],
+    dirty: NDArray[np.uint8],
+    progress: NDArray[np.int64],
+) -> int:
+    """Mark the rays on two threads, merge the second thread's marks; returns voxels visited.
+
+    Rays that reach a block that does not exist yet are left for the serial pass.
+    """
+    table, block_coords, _, _, touched, touched_scan, _ = grid.kernel_arrays
+    endpoint_mask, scan_blocks = grid.scan_scratch
+    shadow, shadow_scan, shadow_blocks = grid.shadow_arrays
+    shadow_count = np.zeros(1, dtype=np.int64)
+    dirty_shadow = np.zeros_like(dirty)
+    visited = np.zeros(2, dtype=np.int64)
+    k.mark_rays_two_way(
+        table, block_coords, endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id,
+        n, offset, active, lut_lo, dirty, dirty_shadow,
+        touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+        shadow, shadow_scan, shadow_blocks, shadow_count, visited,
+    )  # fmt: skip
+    k.merge_shadow(
+        touched, endpoint_mask, touched_scan, scan_blocks, progress,
+        shadow, shadow_blocks, int(shadow_count[0]), scan_id,
+    )  # fmt: skip
+    dirty |= dirty_shadow
+    return int(visited.sum())
 
 
 def _blocks_wanted(scan: ScanEndpoints, index: int) -> int:

@@ -2,8 +2,9 @@
 
 Cells live in 8^3 blocks (Bonxai's leaves) found through an open-addressing hash table of
 block coordinates; any int32 voxel index works and memory is spent only on observed space.
-Each cell costs 4 bytes of log-odds plus 3 bits of masks (exists; touched and endpoint in
-the current scan), about 4.4 bytes per allocated voxel slot with the block's bookkeeping.
+Each cell costs 4 bytes of log-odds plus 4 bits of masks (exists; touched and endpoint in
+the current scan; touched by the second marking thread), about 4.6 bytes per allocated voxel
+slot with the block's bookkeeping.
 The kernels are in ``_kernels.py``; this class owns the arrays, grows them and checks the
 arguments once.
 
@@ -22,8 +23,9 @@ from rolling_bonxai.grid import _kernels as k
 
 __all__ = ["BLOCK_BYTES", "VoxelGrid"]
 
-BLOCK_BYTES = 4 * k.LEAF_CELLS + 8 * k.MASK_WORDS * 3 + 8 + 12 + 4
-"""Bytes per allocated block: log-odds, three masks, scan stamp, coordinate, scan list slot."""
+BLOCK_BYTES = 4 * k.LEAF_CELLS + 8 * k.MASK_WORDS * 4 + 2 * (8 + 4) + 12
+"""Bytes per allocated block: log-odds, four masks (exists, touched, endpoint, the second
+thread's touched), two scan stamps and scan-list slots, the block coordinate."""
 
 _INITIAL_BLOCKS = 64
 _GROWTH = 4  # spare capacity stays untouched zero pages, so a large factor is cheap
@@ -40,6 +42,9 @@ class VoxelGrid:
         "_mask",
         "_meta",
         "_scan_blocks",
+        "_shadow",
+        "_shadow_blocks",
+        "_shadow_scan",
         "_table",
         "_take_values",
         "_take_voxels",
@@ -56,6 +61,9 @@ class VoxelGrid:
         self._touched_scan = np.zeros(capacity, dtype=np.int64)
         self._endpoint_mask = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
         self._scan_blocks = np.zeros(capacity, dtype=np.int32)
+        self._shadow = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
+        self._shadow_scan = np.zeros(capacity, dtype=np.int64)
+        self._shadow_blocks = np.zeros(capacity, dtype=np.int32)
         self._table = np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32)
         self._meta = np.zeros(2, dtype=np.int64)
         # Reused output buffers of ``take_box`` (grown on demand, results are copied out).
@@ -94,6 +102,9 @@ class VoxelGrid:
             self._touched_scan,
             self._endpoint_mask,
             self._scan_blocks,
+            self._shadow,
+            self._shadow_scan,
+            self._shadow_blocks,
             self._table,
         )
         return sum(int(a.nbytes) for a in arrays)
@@ -127,6 +138,11 @@ class VoxelGrid:
         return self._endpoint_mask, self._scan_blocks
 
     @property
+    def shadow_arrays(self) -> tuple[NDArray[np.uint64], NDArray[np.int64], NDArray[np.int32]]:
+        """(shadow, shadow_scan, shadow_blocks): the second ray-marking thread's scratch."""
+        return self._shadow, self._shadow_scan, self._shadow_blocks
+
+    @property
     def apply_arrays(
         self,
     ) -> tuple[NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint64], NDArray[np.int32]]:
@@ -151,6 +167,9 @@ class VoxelGrid:
             self._touched_scan = _regrow(self._touched_scan, new_capacity, used)
             self._endpoint_mask = _regrow(self._endpoint_mask, new_capacity, used)
             self._scan_blocks = _regrow(self._scan_blocks, new_capacity, used)
+            self._shadow = _regrow(self._shadow, new_capacity, used)
+            self._shadow_scan = _regrow(self._shadow_scan, new_capacity, used)
+            self._shadow_blocks = _regrow(self._shadow_blocks, new_capacity, used)
         table_size = _table_size_for(needed)
         if table_size > self._table.shape[0]:
             self._table = np.full(

@@ -367,9 +367,6 @@ def insert_scan(
     cap_blocks = block_coords.shape[0]
     cap_table = table.shape[0]
     use_filter = chunk_n > 0
-    ox = np.int64(origin[0])
-    oy = np.int64(origin[1])
-    oz = np.int64(origin[2])
 
     # Cached chunk of the last visited voxel (chunk filter only).
     clo0 = clo1 = clo2 = np.int64(1)
@@ -442,78 +439,19 @@ def insert_scan(
             return True
 
     if progress[0] == 1:
-        for i in range(progress[1], n_end):
-            if ray_todo[i] == RAY_SKIP:
-                continue
-            ex = np.int64(endpoints[i, 0])
-            ey = np.int64(endpoints[i, 1])
-            ez = np.int64(endpoints[i, 2])
-            dx = ex - ox
-            dy = ey - oy
-            dz = ez - oz
-            sx = np.int64(1) if dx >= 0 else np.int64(-1)
-            sy = np.int64(1) if dy >= 0 else np.int64(-1)
-            sz = np.int64(1) if dz >= 0 else np.int64(-1)
-            dx = abs(dx)
-            dy = abs(dy)
-            dz = abs(dz)
-            n_steps = max(dx, max(dy, dz))
-            if n_steps == 0:
-                continue
-            if (meta[META_BLOCKS] + n_steps + 1) > cap_blocks or 2 * (
-                meta[META_BLOCKS] + n_steps + 1
-            ) > cap_table:
-                progress[1] = i
-                counters[COUNT_DROPPED] += dropped
-                counters[COUNT_CHANGED] += changed
-                counters[COUNT_RAY_VOXELS] += ray_voxels
-                return False
-            x = ox
-            y = oy
-            z = oz
-            ex_err = np.int64(0)
-            ey_err = np.int64(0)
-            ez_err = np.int64(0)
-            cbx = np.int64(-(2**40))
-            cby = cbz = np.int64(0)
-            b = -1
-            for step in range(n_steps):
-                if step > 0:
-                    x, y, z, ex_err, ey_err, ez_err = _ray_step(
-                        x, y, z, ex_err, ey_err, ez_err, dx, dy, dz, sx, sy, sz, n_steps
-                    )
-                if use_filter:
-                    if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
-                        clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
-                            x, y, z, chunk_n, chunk_offset, active, lut_lo
-                        )
-                        chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
-                    if not c_active:
-                        continue
-                bx = x >> 3
-                by = y >> 3
-                bz = z >> 3
-                if bx != cbx or by != cby or bz != cbz:
-                    b = _get_or_create_block(
-                        table, block_coords, logodds, mask, touched, touched_scan, meta,
-                        bx, by, bz,
-                    )  # fmt: skip
-                    cbx = bx
-                    cby = by
-                    cbz = bz
-                    if touched_scan[b] != scan_id:
-                        _begin_block_scan(
-                            b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
-                        )
-                ray_voxels += 1
-                ci = _cell_index(x, y, z)
-                word = ci >> 6
-                bit = np.uint64(1) << np.uint64(ci & 63)
-                tw = touched[b, word]
-                if not (tw & bit):
-                    touched[b, word] = tw | bit
-                    if use_filter:
-                        dirty[d0, d1, d2] = 1
+        stopped_at, visited = _mark_rays_range(
+            table, block_coords, logodds, mask, meta, True,
+            endpoints, origin, ray_todo, progress[1], n_end, scan_id,
+            chunk_n, chunk_offset, active, lut_lo, dirty,
+            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+        )  # fmt: skip
+        ray_voxels += visited
+        if stopped_at < n_end:
+            progress[1] = stopped_at
+            counters[COUNT_DROPPED] += dropped
+            counters[COUNT_CHANGED] += changed
+            counters[COUNT_RAY_VOXELS] += ray_voxels
+            return False
         progress[0] = 2
         progress[1] = 0
 
@@ -527,6 +465,10 @@ def insert_scan(
 def _mark_rays_range(
     table: np.ndarray,
     block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    meta: np.ndarray,
+    create: bool,
     endpoints: np.ndarray,
     origin: np.ndarray,
     ray_todo: np.ndarray,
@@ -543,18 +485,21 @@ def _mark_rays_range(
     target_scan: np.ndarray,
     target_blocks: np.ndarray,
     target_count: np.ndarray,
-) -> Int:
-    """Mark the cells of rays ``start .. stop-1`` in ``target`` without creating blocks.
+) -> tuple[Int, Int]:
+    """Mark the cells that rays ``start .. stop-1`` pass in ``target`` (phase 1 of a scan).
 
-    A ray that reaches a block that does not exist yet is left as ``RAY_CAST`` for the serial
-    pass (which may create blocks); every completed ray becomes ``RAY_SKIP``. Blocks first
-    marked in this scan have their ``target``/``endpoint_target`` rows reset, their
-    ``target_scan`` set to ``scan_id`` and are appended to ``target_blocks``
-    (``target_count[0]`` of them). Only reads the hash table, so two calls on disjoint
-    ranges with disjoint targets can run at the same time.
+    With ``create`` (the serial pass, ``target`` = ``touched``) missing blocks are created;
+    before each ray the worst case must fit the capacity, else it stops at that ray.
+    Without ``create`` it only reads the hash table, so two calls on disjoint ranges with
+    disjoint targets can run at the same time; a ray that reaches a missing block is left
+    as ``RAY_CAST`` for the serial pass. Every completed ray becomes ``RAY_SKIP``. Blocks
+    first marked in this scan get their ``target``/``endpoint_target`` rows reset, their
+    ``target_scan`` set to ``scan_id``, and are appended to ``target_blocks``
+    (``target_count[0]`` of them).
 
     Returns:
-        Voxels visited by the completed rays.
+        (index of the ray it stopped at, ``stop`` when all are done; voxels visited by the
+        completed rays).
     """
     use_filter = chunk_n > 0
     ox = np.int64(origin[0])
@@ -578,6 +523,11 @@ def _mark_rays_range(
         dy = abs(dy)
         dz = abs(dz)
         n_steps = max(dx, max(dy, dz))
+        if create and (
+            meta[META_BLOCKS] + n_steps + 1 > block_coords.shape[0]
+            or 2 * (meta[META_BLOCKS] + n_steps + 1) > table.shape[0]
+        ):
+            return i, visited
         x = ox
         y = oy
         z = oz
@@ -606,10 +556,16 @@ def _mark_rays_range(
             by = y >> 3
             bz = z >> 3
             if bx != cbx or by != cby or bz != cbz:
-                b = _find_block(table, block_coords, bx, by, bz)
-                if b < 0:
-                    complete = False
-                    break
+                if create:
+                    b = _get_or_create_block(
+                        table, block_coords, logodds, mask, target, target_scan, meta,
+                        bx, by, bz,
+                    )  # fmt: skip
+                else:
+                    b = _find_block(table, block_coords, bx, by, bz)
+                    if b < 0:
+                        complete = False
+                        break
                 cbx = bx
                 cby = by
                 cbz = bz
@@ -632,13 +588,16 @@ def _mark_rays_range(
         if complete:
             ray_todo[i] = RAY_SKIP
             visited += ray_visited
-    return visited
+    return stop, visited
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def mark_rays_two_way(
     table: np.ndarray,
     block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    meta: np.ndarray,
     endpoints: np.ndarray,
     origin: np.ndarray,
     ray_todo: np.ndarray,
@@ -671,16 +630,18 @@ def mark_rays_two_way(
     for half in prange(2):
         if half == 0:
             visited[0] = _mark_rays_range(
-                table, block_coords, endpoints, origin, ray_todo, 0, split, scan_id,
+                table, block_coords, logodds, mask, meta, False,
+                endpoints, origin, ray_todo, 0, split, scan_id,
                 chunk_n, chunk_offset, active, lut_lo, dirty,
                 touched, endpoint_mask, touched_scan, scan_blocks, scan_count,
-            )  # fmt: skip
+            )[1]  # fmt: skip
         else:
             visited[1] = _mark_rays_range(
-                table, block_coords, endpoints, origin, ray_todo, split, n_end, scan_id,
+                table, block_coords, logodds, mask, meta, False,
+                endpoints, origin, ray_todo, split, n_end, scan_id,
                 chunk_n, chunk_offset, active, lut_lo, dirty_shadow,
                 shadow, shadow, shadow_scan, shadow_blocks, shadow_count,
-            )  # fmt: skip
+            )[1]  # fmt: skip
 
 
 @njit(cache=True, nogil=True)

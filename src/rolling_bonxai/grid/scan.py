@@ -256,15 +256,16 @@ def _mark_rays_in_parallel(
 
     Rays that reach a block that does not exist yet are left for the serial pass.
     """
-    table, block_coords, _, _, touched, touched_scan, _ = grid.kernel_arrays
+    table, block_coords, logodds, mask, touched, touched_scan, meta = grid.kernel_arrays
     endpoint_mask, scan_blocks = grid.scan_scratch
     shadow, shadow_scan, shadow_blocks = grid.shadow_arrays
     shadow_count = np.zeros(1, dtype=np.int64)
     dirty_shadow = np.zeros_like(dirty)
     visited = np.zeros(2, dtype=np.int64)
     k.mark_rays_two_way(
-        table, block_coords, endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id,
-        n, offset, active, lut_lo, dirty, dirty_shadow,
+        table, block_coords, logodds, mask, meta,
+        endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id, n, offset,
+        active, lut_lo, dirty, dirty_shadow,
         touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
         shadow, shadow_scan, shadow_blocks, shadow_count, visited,
     )  # fmt: skip

@@ -22,7 +22,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
@@ -45,6 +45,7 @@ from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import ChunkFormatError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
+from rolling_bonxai.grid.scan import as_points
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.types import ChunkKey
 
@@ -116,12 +117,6 @@ class RollingStats:
 
 
 @dataclass(slots=True)
-class _ChunkState:
-    dirty: bool = False
-    origin: str = "new"  # "new", "disk", "memory", "stale", "corrupt"
-
-
-@dataclass(slots=True)
 class _Counters:
     dropped_points: int = 0
     corrupt_chunks: int = 0
@@ -129,8 +124,6 @@ class _Counters:
     chunks_saved: int = 0
     chunks_loaded: int = 0
     nonfinite_points: int = 0
-    scans: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,7 +232,7 @@ class RollingOccupancyMap:
                 clock_ns=clock_ns,
             )
         self._metadata = _StoreMetadata(self._store)
-        self._active: dict[ChunkKey, _ChunkState] = {}
+        self._active: dict[ChunkKey, bool] = {}  # chunk in memory -> dirty
         self._wanted: set[ChunkKey] = set()
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
@@ -311,7 +304,7 @@ class RollingOccupancyMap:
 
     def dirty_chunks(self) -> list[ChunkKey]:
         """Active chunks an update touched since they were loaded or saved, sorted."""
-        return sorted(k for k, s in self._active.items() if s.dirty)
+        return sorted(k for k, dirty in self._active.items() if dirty)
 
     def pending_chunks(self) -> list[ChunkKey]:
         """Chunks whose load is in flight, sorted."""
@@ -373,17 +366,14 @@ class RollingOccupancyMap:
         result = self._map.last_result
         assert result is not None
         for key in chunk_filter.dirty_chunks():
-            self._active[key].dirty = True
+            self._active[key] = True
         nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
-        self._counters.scans += 1
         return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
         """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""
-        from rolling_bonxai.grid.scan import as_points
-
         cloud = as_points(points)
         n_in = int(cloud.shape[0])
         occ = self._params.occupancy
@@ -417,12 +407,12 @@ class RollingOccupancyMap:
             if key in self._active or key in self._pending:
                 continue
             if key in self._evicting:  # left and came back before its cells were taken out
-                self._active[key] = _ChunkState(dirty=self._evicting.pop(key), origin="memory")
+                self._active[key] = self._evicting.pop(key)
                 continue
             if self._io is not None and self._io.on_disk(key):
                 if self._is_stale_on_disk(key, ctx):
                     self._io.set_aside(key, "stale")
-                    self._active[key] = _ChunkState(origin="stale")
+                    self._active[key] = False  # a fresh chunk replaces the stale file
                     created += 1
                     continue
                 is_reference = key == ctx.current_chunk
@@ -430,7 +420,7 @@ class RollingOccupancyMap:
                 self._pending.add(key)
                 requested += 1
             else:
-                self._active[key] = _ChunkState(origin="new")
+                self._active[key] = False
                 created += 1
         return created, evicted, requested
 
@@ -447,7 +437,7 @@ class RollingOccupancyMap:
     def _evict(self, keys: list[ChunkKey]) -> int:
         """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
         for key in keys:
-            self._evicting[key] = self._active.pop(key).dirty
+            self._evicting[key] = self._active.pop(key)
         return len(keys)
 
     def _drain_evictions(self, budget_s: float) -> None:
@@ -525,7 +515,7 @@ class RollingOccupancyMap:
                     result.error,
                     result.quarantined_to,
                 )
-                self._active[key] = _ChunkState(origin="corrupt")
+                self._active[key] = False
                 return 1
             # A transient read error: do not activate (an empty chunk would later be saved
             # over the good file); ask again after a pause while it is still wanted.
@@ -538,7 +528,7 @@ class RollingOccupancyMap:
         if cells.voxels.shape[0]:
             self._map.set_cells(cells.voxels, cells.logodds)
         # A chunk served from a pending or failed save may not be on disk yet.
-        self._active[key] = _ChunkState(dirty=result.source == "memory", origin=result.source)
+        self._active[key] = result.source == "memory"
         self._counters.chunks_loaded += 1
         return 1
 
@@ -606,7 +596,7 @@ class RollingOccupancyMap:
                 occupancy, voxels, values, self._map.options.threshold_logodds
             )
         io = self._io.stats() if self._io is not None else None
-        dirty = sum(1 for s in self._active.values() if s.dirty)
+        dirty = sum(self._active.values())
         return RollingStats(
             active_chunks=len(self._active),
             dirty_chunks=dirty,
@@ -656,7 +646,7 @@ class RollingOccupancyMap:
         if dirty:
             for key in dirty:
                 self._io.submit_save(key, ChunkCells(*self.chunk_cells(key)))
-                self._active[key].dirty = False
+                self._active[key] = False
                 self._counters.chunks_saved += 1
         self._io.retry_failed_saves()
         ok = self._io.flush(timeout_s)
@@ -680,7 +670,7 @@ class RollingOccupancyMap:
                 self._io.close()
 
     def __del__(self) -> None:
-        dirty = sum(1 for state in getattr(self, "_active", {}).values() if state.dirty)
+        dirty = sum(getattr(self, "_active", {}).values())
         if not getattr(self, "_closed", True) and dirty:
             log.warning(
                 "RollingOccupancyMap dropped without close(): %d dirty chunks were not saved; "

@@ -56,7 +56,8 @@ log = logging.getLogger(__name__)
 _REFERENCE_PRIORITY = 2.0  # the robot's own chunk loads before everything else
 _MAX_SEARCH_RADIUS = 16
 _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
-_MAINTENANCE_SHARE = 0.25  # load merging and eviction work per scan, share of the update time
+_MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
+_EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 
 
 @dataclass(frozen=True, slots=True)
@@ -338,7 +339,7 @@ class RollingOccupancyMap:
         integrate_started = time.perf_counter()
         result = self._integrate(cloud, sensor, range_m)
         self._last_integrate_s = time.perf_counter() - integrate_started
-        self._drain_evictions(_MAINTENANCE_SHARE * self._last_integrate_s)
+        self._drain_evictions(self._eviction_share(moved))
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -440,17 +441,16 @@ class RollingOccupancyMap:
             self._evicting[key] = self._active.pop(key)
         return len(keys)
 
-    def _drain_evictions(self, budget_s: float) -> None:
-        """Take deactivated chunks out of the grid, oldest first, handing dirty ones to the saver.
+    def _drain_evictions(self, count: int) -> None:
+        """Take up to ``count`` deactivated chunks out of the grid, oldest first.
 
-        Spends about ``budget_s`` (at least one chunk per call) so a transition does not make
-        one scan slow, and more while the backlog exceeds two transitions' worth of chunks,
-        which bounds the memory held by chunks on their way out.
+        Dirty ones are handed to the saver. More are taken while the backlog exceeds two
+        transitions' worth of chunks, which bounds the memory of chunks on their way out.
         """
-        deadline = time.perf_counter() + budget_s
         radius = max(self._policy.radius, 1)
         backlog_bound = 2 * (2 * radius + 1) ** 2
-        while self._evicting:
+        taken = 0
+        while self._evicting and (taken < count or len(self._evicting) > backlog_bound):
             key, dirty = next(iter(self._evicting.items()))
             del self._evicting[key]
             lo, hi = self._coords.chunk_voxel_bounds(key)
@@ -458,8 +458,18 @@ class RollingOccupancyMap:
             if dirty and self._io is not None:
                 self._io.submit_save(key, ChunkCells(voxels, values))
                 self._counters.chunks_saved += 1
-            if time.perf_counter() >= deadline and len(self._evicting) <= backlog_bound:
-                break
+            taken += 1
+
+    def _eviction_share(self, transition: bool) -> int:
+        """How many deactivated chunks to take out after this scan.
+
+        The backlog is spread over the next ``_EVICTION_SPREAD_SCANS`` scans, so the work of
+        one transition (a face of the window: (2r+1)^2 chunks) is shared out evenly; the
+        transition scan itself, which already changed the window, takes none.
+        """
+        if transition:
+            return 0
+        return math.ceil(len(self._evicting) / _EVICTION_SPREAD_SCANS)
 
     def _merge_finished_loads(self, budget_s: float | None = None) -> int:
         """Promote finished loads that are still wanted; note failed saves.
@@ -639,7 +649,7 @@ class RollingOccupancyMap:
             True if every save succeeded (always True without I/O).
         """
         self._check_open()
-        self._drain_evictions(math.inf)
+        self._drain_evictions(len(self._evicting))
         if self._io is None:
             return True
         dirty = self.dirty_chunks()

@@ -9,7 +9,7 @@ from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.grid.rays import ray_voxels
-from rolling_bonxai.grid.scan import ChunkFilter
+from rolling_bonxai.grid.scan import _PARALLEL_MIN_RAYS, ChunkFilter
 
 __all__ = ["warmup"]
 
@@ -24,7 +24,8 @@ def _frozen(array: NDArray[np.int32]) -> NDArray[np.int32]:
 def warmup() -> None:
     """Run every kernel once on a tiny input so later calls do not pay for compilation.
 
-    Covers the scan update (with and without the chunk filter), queries, extraction,
+    Covers the scan update (with and without the chunk filter, serial and two-thread ray
+    marking), queries, extraction,
     eviction, the Bonxai encoder and decoder, for writable and read-only inputs alike (the
     I/O workers hand read-only arrays around).
     """
@@ -38,6 +39,10 @@ def warmup() -> None:
         active=np.ones((3, 3, 3), dtype=np.uint8),
     )
     occupancy.insert_point_cloud(points, (0.0, 0.0, 0.0), 5.0, chunk_filter=chunk_filter)
+    # A cloud large enough for the two-thread ray marking, twice (new blocks, then warm).
+    many = np.random.default_rng(0).uniform(-4.0, 4.0, (_PARALLEL_MIN_RAYS, 3))
+    for _ in range(2):
+        occupancy.insert_point_cloud(many, (0.0, 0.0, 0.0), 5.0, chunk_filter=chunk_filter)
     occupancy.is_occupied(points)
     voxels, values = occupancy.cells()
     for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):

@@ -10,10 +10,13 @@ start of each insert.
 
 An insert reads like the algorithm:
 
-1. merge finished loads (and note failed saves),
+1. merge finished loads (and note failed saves), retry failed reads,
 2. let the transition manager decide whether the reference chunk moved,
-3. if it did, request loads / create fresh chunks / evict what the policy no longer wants,
-4. integrate the scan into every active chunk (hits win across chunk borders too).
+3. if it did, request loads / create fresh chunks / deactivate what the policy no longer
+   wants,
+4. integrate the scan into every active chunk (hits win across chunk borders too),
+5. take this scan's share of deactivated chunks out of the grid and hand dirty ones to
+   the saver.
 """
 
 from __future__ import annotations

@@ -20,14 +20,16 @@ import json
 import logging
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
+
+_RunResult = TypeVar("_RunResult")
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -313,20 +315,7 @@ def demo(
             revisit_check=revisit_check,
         )
         with _StopSignals() as stop:
-            try:
-                with _ProgressBar(err, enabled=not quiet) as bar:
-                    result = run_demo(
-                        config,
-                        on_scan=bar.update,
-                        notify=lambda msg: err.print(msg, highlight=False),
-                        should_stop=stop.requested,
-                    )
-            except KeyboardInterrupt:
-                err.print(
-                    "interrupted twice: stopped at once; what was in memory was saved",
-                    highlight=False,
-                )
-                raise typer.Exit(stop.exit_code) from None
+            result = _run_stoppable(err, stop, quiet, lambda **hooks: run_demo(config, **hooks))
     summary = result.summary
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)
@@ -421,24 +410,29 @@ def replay(
             max_range_m=max_range,
         )
         with _StopSignals() as stop:
-            try:
-                with _ProgressBar(err, enabled=not quiet) as bar:
-                    summary = run_replay(
-                        config,
-                        on_scan=bar.update,
-                        notify=lambda msg: err.print(msg, highlight=False),
-                        should_stop=stop.requested,
-                    )
-            except KeyboardInterrupt:
-                err.print(
-                    "interrupted twice: stopped at once; what was in memory was saved",
-                    highlight=False,
-                )
-                raise typer.Exit(stop.exit_code) from None
+            summary = _run_stoppable(err, stop, quiet, lambda **hooks: run_replay(config, **hooks))
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)
         raise typer.Exit(stop.exit_code)
     _print_summary(console, f"rolling-bonxai replay of {folder}", summary)
+
+
+def _run_stoppable(
+    err: Console, stop: _StopSignals, quiet: bool, run: Callable[..., _RunResult]
+) -> _RunResult:
+    """Run a mapping job with a progress bar; a second interrupt stops it at once."""
+    try:
+        with _ProgressBar(err, enabled=not quiet) as bar:
+            return run(
+                on_scan=bar.update,
+                notify=lambda msg: err.print(msg, highlight=False),
+                should_stop=stop.requested,
+            )
+    except KeyboardInterrupt:
+        err.print(
+            "interrupted twice: stopped at once; what was in memory was saved", highlight=False
+        )
+        raise typer.Exit(stop.exit_code) from None
 
 
 def _threshold_logodds(probability: float) -> int:

@@ -209,7 +209,7 @@ def test_grid_growth_and_block_removal_keep_the_table_consistent() -> None:
         m.insert_point_cloud(rng.uniform(-20, 20, (400, 3)), (0.0, 0.0, 0.0), 30.0)
     before = cell_dict(m)
     lo, hi = np.array([-50, -50, -50]), np.array([30, 200, 200])
-    removed = m.grid.clear_box(lo, hi)
+    removed = m.grid.take_box(lo, hi, remove=True)[1].shape[0]
     expected = {v: x for v, x in before.items() if not all(lo[i] <= v[i] < hi[i] for i in range(3))}
     assert removed == len(before) - len(expected)
     assert cell_dict(m) == expected

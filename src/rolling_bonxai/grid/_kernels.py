@@ -775,28 +775,21 @@ def gather_cells(
     logodds: np.ndarray,
     mask: np.ndarray,
     n_blocks: Int,
-    lo: np.ndarray,
-    hi: np.ndarray,
     lo_logodds: Int,
     hi_logodds: Int,
     out_voxels: np.ndarray,
     out_logodds: np.ndarray,
 ) -> Int:
-    """Write every existing cell with voxel in [lo, hi) and lo_logodds <= value <= hi_logodds.
+    """Write every existing cell with lo_logodds <= value <= hi_logodds.
 
     ``out_voxels``/``out_logodds`` may have zero rows to only count. Returns the count.
     """
-    box = _box(lo, hi)
     count = 0
     capacity = out_voxels.shape[0]
     for b in range(n_blocks):
         bx = np.int64(block_coords[b, 0]) << 3
         by = np.int64(block_coords[b, 1]) << 3
         bz = np.int64(block_coords[b, 2]) << 3
-        if bx + 8 <= lo[0] or bx >= hi[0] or by + 8 <= lo[1] or by >= hi[1]:
-            continue
-        if bz + 8 <= lo[2] or bz >= hi[2]:
-            continue
         for w in range(MASK_WORDS):
             word = mask[b, w]
             if word == 0:
@@ -808,8 +801,6 @@ def gather_cells(
                 x = bx + (ci & 7)
                 y = by + ((ci >> 3) & 7)
                 z = bz + (ci >> 6)
-                if not _in_box(x, y, z, box):
-                    continue
                 value = logodds[b, ci]
                 if value < lo_logodds or value > hi_logodds:
                     continue
@@ -820,56 +811,6 @@ def gather_cells(
                     out_logodds[count] = value
                 count += 1
     return count
-
-
-@njit(cache=True, nogil=True)
-def clear_box(
-    table: np.ndarray,
-    block_coords: np.ndarray,
-    logodds: np.ndarray,
-    mask: np.ndarray,
-    touched: np.ndarray,
-    touched_scan: np.ndarray,
-    meta: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-) -> Int:
-    """Delete every cell with voxel in [lo, hi); drop blocks left empty. Returns cells removed."""
-    box = _box(lo, hi)
-    n_blocks = meta[META_BLOCKS]
-    empty = np.zeros(n_blocks, dtype=np.int64)
-    n_empty = 0
-    removed = 0
-    for b in range(n_blocks):
-        bx = np.int64(block_coords[b, 0]) << 3
-        by = np.int64(block_coords[b, 1]) << 3
-        bz = np.int64(block_coords[b, 2]) << 3
-        if bx + 8 <= lo[0] or bx >= hi[0] or by + 8 <= lo[1] or by >= hi[1]:
-            continue
-        if bz + 8 <= lo[2] or bz >= hi[2]:
-            continue
-        any_left = False
-        for ci in range(LEAF_CELLS):
-            w = ci >> 6
-            bit = np.uint64(1) << np.uint64(ci & 63)
-            if not (mask[b, w] & bit):
-                continue
-            x = bx + (ci & 7)
-            y = by + ((ci >> 3) & 7)
-            z = bz + (ci >> 6)
-            if _in_box(x, y, z, box):
-                mask[b, w] &= ~bit
-                removed += 1
-            else:
-                any_left = True
-        if not any_left:
-            empty[n_empty] = b
-            n_empty += 1
-    meta[META_CELLS] -= removed
-    # Descending order: the block moved into a hole is never one still to be removed.
-    for k in range(n_empty - 1, -1, -1):
-        _remove_block(table, block_coords, logodds, mask, touched, touched_scan, meta, empty[k])
-    return removed
 
 
 @njit(cache=True, nogil=True)
@@ -1029,7 +970,8 @@ def take_box_ordered(
                             empty[n_remove] = b
                             n_remove += 1
                 if remove and n_remove:
-                    # Blocks of one root; remove the highest index first (see clear_box).
+                    # Blocks of one root; remove the highest index first, so the block moved
+                    # into a hole is never one still to be removed.
                     order = np.sort(empty[:n_remove])
                     for j in range(n_remove - 1, -1, -1):
                         _remove_block(

@@ -7,6 +7,7 @@ threshold, unknown <=> no cell or logodds == threshold.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -269,15 +270,8 @@ def summarize_cells(
     total_sum = int(values.astype(np.int64).sum())
     mean = abs(total_sum) // total if total else 0  # int64 division truncates toward zero
     mean = -mean if total_sum < 0 else mean
-    return OccupancyStats(
-        total_memory_bytes=quick.total_memory_bytes,
-        grid_memory_bytes=quick.grid_memory_bytes,
-        total_active_cells=quick.total_active_cells,
-        total_insertions=quick.total_insertions,
-        hit_points_added=quick.hit_points_added,
-        miss_points_added=quick.miss_points_added,
-        dropped_nonfinite_points=quick.dropped_nonfinite_points,
-        has_data=quick.has_data,
+    return dataclasses.replace(
+        quick,
         full=True,
         occupied_cells=occupied,
         free_cells=free,

@@ -197,20 +197,14 @@ class VoxelGrid:
         return values, exists
 
     def cells(
-        self,
-        lo: NDArray[np.int64] | None = None,
-        hi: NDArray[np.int64] | None = None,
-        min_logodds: int = -(2**31),
-        max_logodds: int = 2**31 - 1,
+        self, min_logodds: int = -(2**31), max_logodds: int = 2**31 - 1
     ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-        """Existing cells inside the voxel box [lo, hi) whose log-odds lie in [min, max].
+        """Existing cells whose log-odds lie in [min_logodds, max_logodds].
 
         Returns:
             (K, 3) int32 voxels and (K,) int32 log-odds, grouped by block.
         """
-        box_lo = np.full(3, -(2**62), dtype=np.int64) if lo is None else np.asarray(lo, np.int64)
-        box_hi = np.full(3, 2**62, dtype=np.int64) if hi is None else np.asarray(hi, np.int64)
-        args = (self._block_coords, self._logodds, self._mask, self.block_count, box_lo, box_hi)
+        args = (self._block_coords, self._logodds, self._mask, self.block_count)
         count = k.gather_cells(
             *args,
             min_logodds,
@@ -234,12 +228,6 @@ class VoxelGrid:
         progress = np.zeros(1, dtype=np.int64)
         while not k.set_cells(*self.kernel_arrays, voxels, values, progress):
             self.grow(max(64, voxels.shape[0] - int(progress[0])))
-
-    def clear_box(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> int:
-        """Delete every cell in the voxel box [lo, hi); returns how many were deleted."""
-        return int(
-            k.clear_box(*self.kernel_arrays, np.asarray(lo, np.int64), np.asarray(hi, np.int64))
-        )
 
     def take_box(
         self, lo: NDArray[np.int64], hi: NDArray[np.int64], *, remove: bool
@@ -271,11 +259,6 @@ class VoxelGrid:
                 )
             )
         return self._take_voxels[:count].copy(), self._take_values[:count].copy()
-
-    def clear(self) -> None:
-        """Delete every cell (keeps the capacity)."""
-        self._meta[:] = 0
-        self._table[:, 3] = k.EMPTY_SLOT
 
 
 def _table_size_for(blocks: int) -> int:

@@ -53,5 +53,4 @@ def warmup() -> None:
     lo, hi = np.array([-4, -4, -4]), np.array([4, 4, 4])
     occupancy.grid.take_box(lo, hi, remove=False)
     occupancy.grid.take_box(lo, hi, remove=True)
-    occupancy.grid.clear_box(np.array([0, 0, 0]), np.array([2, 2, 2]))
     ray_voxels((0, 0, 0), (3, 1, 0))

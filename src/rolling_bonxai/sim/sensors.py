@@ -159,18 +159,8 @@ def spinning_lidar(
         (N, 3) float64 points, world frame, metres, in beam order (row-major), N =
         rows * cols with misses returned.
     """
-    if not max_range_m > 0.0:
-        raise ValueError(f"max_range_m must be > 0, got {max_range_m}")
-    pose = _check_pose(world_from_sensor)
-    dirs = np.ascontiguousarray(lidar_directions(rows, cols, vfov_deg) @ pose[:3, :3].T)
-    origin = np.ascontiguousarray(pose[:3, 3])
-    t = cast_world_rays(world, origin, dirs, max_range_m)
-    hit = np.isfinite(t)
-    if return_misses:
-        t = np.where(hit, t, max_range_m)
-    else:
-        dirs, t = dirs[hit], t[hit]
-    return np.ascontiguousarray(origin + dirs * t[:, None])
+    directions = lidar_directions(rows, cols, vfov_deg)
+    return _sense(world, world_from_sensor, directions, max_range_m, return_misses)
 
 
 def depth_camera(
@@ -203,10 +193,27 @@ def depth_camera(
     Returns:
         (N, 3) float64 points, world frame, metres, row-major pixel order.
     """
+    directions = depth_camera_directions(width, height, hfov_deg)
+    return _sense(world, world_from_sensor, directions, max_range_m, return_misses)
+
+
+def _sense(
+    world: World,
+    world_from_sensor: FloatArray,
+    directions: FloatArray,
+    max_range_m: float,
+    return_misses: bool,
+) -> Points:
+    """Cast (N, 3) sensor-frame ray directions from the sensor pose; world-frame points.
+
+    A ray's parameter ``t`` is the distance in units of its direction's length (depth for
+    the camera, range for the lidar); rays that hit nothing within ``max_range_m`` end
+    there when ``return_misses``, else they are dropped.
+    """
     if not max_range_m > 0.0:
         raise ValueError(f"max_range_m must be > 0, got {max_range_m}")
     pose = _check_pose(world_from_sensor)
-    dirs = np.ascontiguousarray(depth_camera_directions(width, height, hfov_deg) @ pose[:3, :3].T)
+    dirs = np.ascontiguousarray(directions @ pose[:3, :3].T)
     origin = np.ascontiguousarray(pose[:3, 3])
     t = cast_world_rays(world, origin, dirs, max_range_m)
     hit = np.isfinite(t)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -65,3 +68,33 @@ def ring_scan(
 @pytest.fixture
 def store_root(tmp_path: Path) -> Path:
     return tmp_path / "chunks"
+
+
+def run_command(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run a system command (mount, umount), capturing its output; never raises on failure."""
+    return subprocess.run(list(args), capture_output=True, text=True, timeout=30, check=False)
+
+
+def mount(*args: str) -> None:
+    """``mount ARGS``; skips the test when mounting is not permitted (needs CAP_SYS_ADMIN)."""
+    proc = run_command("mount", *args)
+    if proc.returncode != 0:
+        message = proc.stderr.strip()
+        if any(
+            s in message.lower() for s in ("permission", "only root", "not permitted", "superuser")
+        ):
+            pytest.skip(f"mounting a tmpfs needs CAP_SYS_ADMIN (run as root): {message}")
+        pytest.fail(f"mount {' '.join(args)} failed: {message}")
+
+
+@contextmanager
+def mounted_tmpfs(parent: Path, size: str, name: str = "tmpfs") -> Iterator[Path]:
+    """A real tmpfs of ``size`` (e.g. "64k") at ``parent/name``, unmounted whatever happens."""
+    mnt = parent / name
+    mnt.mkdir()
+    mount("-t", "tmpfs", "-o", f"size={size},mode=0755", "tmpfs", str(mnt))
+    try:
+        yield mnt
+    finally:
+        if run_command("umount", str(mnt)).returncode != 0:
+            run_command("umount", "-l", str(mnt))

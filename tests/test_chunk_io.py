@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,6 +24,7 @@ from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
 from rolling_bonxai.types import ChunkKey
+from tests.conftest import mounted_tmpfs, run_command
 
 RES = 0.1
 CS = ChunkCoordinateSystem(RES, 3.2)  # 32 voxels per chunk edge
@@ -496,29 +496,11 @@ def test_worker_exceptions_come_back_through_poll(make_io: Callable[..., ChunkIO
 # ---------------------------------------------------------------- full disk (tmpfs)
 
 
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(list(args), capture_output=True, text=True, check=False)
-
-
 @pytest.fixture
 def tiny_fs(tmp_path: Path) -> Iterator[Path]:
     """A 64 KiB tmpfs mounted inside tmp_path (needs root / CAP_SYS_ADMIN)."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    res = _run("mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt))
-    if res.returncode != 0:
-        text = res.stderr.lower()
-        if "permission" in text or "only root" in text or "not permitted" in text:
-            pytest.skip(
-                "mounting a tmpfs needs CAP_SYS_ADMIN (run as root) to test a full disk: "
-                + res.stderr.strip()
-            )
-        pytest.fail(f"mount tmpfs failed: {res.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path, "64k", "tiny") as mnt:
         yield mnt
-    finally:
-        if _run("umount", str(mnt)).returncode != 0:
-            _run("umount", "-l", str(mnt))
 
 
 def _fill_disk(io: ChunkIO, rng: np.random.Generator) -> tuple[Key, ChunkCells, Key, ChunkCells]:
@@ -561,7 +543,7 @@ def test_full_disk_close_raises_naming_keys(make_io: Callable[..., ChunkIO], tin
 def test_full_disk_retry_after_space_freed(make_io: Callable[..., ChunkIO], tiny_fs: Path) -> None:
     io = make_io(tiny_fs / "map")
     _, _, big_key, big = _fill_disk(io, np.random.default_rng(10))
-    res = _run("mount", "-o", "remount,size=1m", str(tiny_fs))
+    res = run_command("mount", "-o", "remount,size=1m", str(tiny_fs))
     assert res.returncode == 0, res.stderr
     assert io.retry_failed_saves() == 1
     assert io.flush(timeout_s=WAIT_S)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,7 +25,7 @@ from rolling_bonxai.errors import StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.rolling_map import RollingOccupancyMap
 from rolling_bonxai.storage.filesystem import FileChunkStore
-from tests.conftest import ring_scan, rolling_params
+from tests.conftest import mount, mounted_tmpfs, ring_scan, rolling_params
 
 Key = tuple[int, int, int]
 Cells = dict[tuple[int, int, int], int]
@@ -38,30 +37,11 @@ AWAY_X = 8.0  # chunk 5: home's chunks -1..1 are all evicted (radius 1)
 REASONS = {"full": "disk full", "read-only": "read-only"}
 
 
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(list(args), capture_output=True, text=True, timeout=30, check=False)
-
-
-def _mount(*args: str) -> None:
-    proc = _run("mount", *args)
-    if proc.returncode != 0:
-        message = proc.stderr.strip()
-        if any(s in message.lower() for s in ("permission denied", "not permitted", "superuser")):
-            pytest.skip(f"mounting a tmpfs needs CAP_SYS_ADMIN: {message}")
-        pytest.fail(f"mount {' '.join(args)} failed: {message}")
-
-
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A fresh tmpfs of ``TMPFS_SIZE``, unmounted afterwards whatever happened."""
-    mnt = tmp_path / "mnt"
-    mnt.mkdir()
-    _mount("-t", "tmpfs", "-o", f"size={TMPFS_SIZE},mode=0755", "tmpfs", str(mnt))
-    try:
+    with mounted_tmpfs(tmp_path, TMPFS_SIZE, "mnt") as mnt:
         yield mnt
-    finally:
-        if _run("umount", str(mnt)).returncode != 0:
-            _run("umount", "-l", str(mnt))
 
 
 def _fill(mnt: Path) -> Path:
@@ -88,14 +68,14 @@ def _break(mode: str, mnt: Path) -> None:
     if mode == "full":
         _fill(mnt)
     else:
-        _mount("-o", "remount,ro", str(mnt))
+        mount("-o", "remount,ro", str(mnt))
 
 
 def _repair(mode: str, mnt: Path) -> None:
     if mode == "full":
-        _mount("-o", "remount,size=64m", str(mnt))
+        mount("-o", "remount,size=64m", str(mnt))
     else:
-        _mount("-o", "remount,rw", str(mnt))
+        mount("-o", "remount,rw", str(mnt))
 
 
 def _as_dict(voxels: np.ndarray, values: np.ndarray) -> Cells:
@@ -250,7 +230,7 @@ def test_read_only_folder_is_refused_with_its_path(tmpfs: Path) -> None:
         _map_ring(rm, HOME_X, seed=0)
     saved = _files(FileChunkStore(root))
     assert saved
-    _mount("-o", "remount,ro", str(tmpfs))
+    mount("-o", "remount,ro", str(tmpfs))
     with pytest.raises(StorageError) as info:
         RollingOccupancyMap(rolling_params(root))
     assert str(root) in str(info.value) and "read-only" in str(info.value)

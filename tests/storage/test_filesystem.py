@@ -20,6 +20,7 @@ from rolling_bonxai.errors import ChunkFormatError, ConfigError, StorageError
 from rolling_bonxai.storage import filesystem
 from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
 from rolling_bonxai.storage.timestamp_file import read_timestamp_file
+from tests.conftest import mounted_tmpfs, run_command
 
 T0 = 1_797_130_007_221_912_289
 CPP_STAMP = b"creation: 100\nmodified: 200\naccessed: 300\ncount: 2"
@@ -292,28 +293,11 @@ def test_sigkill_never_tears(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- full and read-only disks
 
 
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(list(args), capture_output=True, text=True, check=False)
-
-
 @pytest.fixture
 def tiny_fs(tmp_path: Path) -> Iterator[Path]:
     """A 64 KiB tmpfs mounted inside tmp_path (needs root / CAP_SYS_ADMIN)."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    res = _run("mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt))
-    if res.returncode != 0:
-        if "permission" in res.stderr.lower() or "only root" in res.stderr.lower():
-            pytest.skip(
-                "mounting a tmpfs needs CAP_SYS_ADMIN (run as root) to test a full disk: "
-                + res.stderr.strip()
-            )
-        pytest.fail(f"mount tmpfs failed: {res.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path, "64k", "tiny") as mnt:
         yield mnt
-    finally:
-        if _run("umount", str(mnt)).returncode != 0:
-            _run("umount", "-l", str(mnt))
 
 
 def test_disk_full(tiny_fs: Path) -> None:
@@ -336,7 +320,7 @@ def test_disk_full(tiny_fs: Path) -> None:
 def test_read_only(tiny_fs: Path, caplog: pytest.LogCaptureFixture) -> None:
     store = FileChunkStore(tiny_fs / "map")
     store.write((0, 0, 0), b"keep me", 1)
-    res = _run("mount", "-o", "remount,ro", str(tiny_fs))
+    res = run_command("mount", "-o", "remount,ro", str(tiny_fs))
     assert res.returncode == 0, res.stderr
     with pytest.raises(StorageError, match="read-only or not permitted"):
         store.write((0, 0, 0), b"lost?", 2)
@@ -347,5 +331,5 @@ def test_read_only(tiny_fs: Path, caplog: pytest.LogCaptureFixture) -> None:
     assert "cannot record access" in caplog.text
     with pytest.raises(StorageError, match="read-only or not permitted"):
         FileChunkStore(tiny_fs / "map")
-    assert _run("mount", "-o", "remount,rw", str(tiny_fs)).returncode == 0
+    assert run_command("mount", "-o", "remount,rw", str(tiny_fs)).returncode == 0
     assert FileChunkStore(tiny_fs / "map").read((0, 0, 0), 4) == b"keep me"

@@ -205,15 +205,23 @@ class RollingOccupancyMap:
         params: all parameters (``RollingParams()`` gives the original's defaults).
         clock_ns: wall clock in ns since the Unix epoch (for ``.timestamp`` files and the
             temporal policy); injectable for tests.
+        deterministic: wait for every wanted chunk's load before integrating a scan, so the
+            same scans give the same map on any machine speed (offline runs: bags, folders,
+            the demo). Off by default: live mapping never waits on the disk.
 
     With ``rolling.asyncio.enable_io`` false there is no disk at all: chunks that leave the
     window are forgotten (a sliding local map).
     """
 
     def __init__(
-        self, params: RollingParams | None = None, *, clock_ns: Callable[[], int] = time.time_ns
+        self,
+        params: RollingParams | None = None,
+        *,
+        clock_ns: Callable[[], int] = time.time_ns,
+        deterministic: bool = False,
     ) -> None:
         self._params = params if params is not None else RollingParams()
+        self._deterministic = deterministic
         p = self._params
         self._clock_ns = clock_ns
         self._coords = ChunkCoordinateSystem(
@@ -335,10 +343,12 @@ class RollingOccupancyMap:
         sensor = _check_origin(origin)
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
 
-        loaded = self._merge_finished_loads()
+        loaded = self._merge_finished_loads(math.inf if self._deterministic else None)
         self._retry_failed_loads()
         moved = self._transitions.update(sensor)
         created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
+        if self._deterministic:
+            loaded += self._wait_for_wanted()
         integrate_started = time.perf_counter()
         result = self._integrate(cloud, sensor, range_m)
         self._last_integrate_s = time.perf_counter() - integrate_started
@@ -360,6 +370,22 @@ class RollingOccupancyMap:
             integrate_s=self._last_integrate_s,
             maintenance_s=duration_s - self._last_integrate_s,
         )
+
+    def _wait_for_wanted(self) -> int:
+        """Block until every requested load finished and merge them (deterministic mode).
+
+        Read errors are retried after their pause until the chunk loads.
+        """
+        merged = 0
+        if self._io is None:
+            return 0
+        while self._pending or any(k in self._wanted for k in self._retry_at):
+            self._io.wait_for_loads()
+            merged += self._merge_finished_loads(math.inf)
+            if self._retry_at:
+                time.sleep(min(_RETRY_S, 0.05))
+                self._retry_failed_loads()
+        return merged
 
     def _integrate(
         self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
@@ -643,6 +669,21 @@ class RollingOccupancyMap:
             done = self._io.wait_for_loads(timeout_s=timeout_s)
         self._merge_finished_loads(math.inf)
         return done
+
+    def release_memory(self) -> int:
+        """Free what memory can be freed without changing any chunk (no chunk turns dirty).
+
+        Takes every deactivated chunk out of the grid (saving the dirty ones) and shrinks
+        the grid's arrays to what its blocks use.
+
+        Returns:
+            Bytes of array capacity released.
+        """
+        self._check_open()
+        before = self._map.grid.reserved_bytes
+        self._drain_evictions(len(self._evicting))
+        self._map.grid.shrink_to_fit()
+        return max(before - self._map.grid.reserved_bytes, 0)
 
     # -------------------------------------------------------------- persistence
     def flush(self, timeout_s: float | None = None) -> bool:

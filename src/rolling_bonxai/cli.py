@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from rich.console import Console
     from rich.progress import Progress, TaskID
 
-    from rolling_bonxai.demo import RunSummary, ScanReport
+    from rolling_bonxai.pipeline.run import RunSummary, ScanReport
 
 __all__ = ["app", "main"]
 

@@ -18,14 +18,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import re
-import resource
 import shutil
-import sys
 import time
-from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
@@ -35,6 +32,16 @@ from numpy.typing import NDArray
 from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import ChunkFormatError, RollingBonxaiError
 from rolling_bonxai.folder_tools import chunk_files
+from rolling_bonxai.pipeline.run import (
+    Recorder,
+    RunSummary,
+    ScanReport,
+    current_rss_bytes,
+    peak_rss_bytes,
+    run_mapping,
+)
+from rolling_bonxai.pipeline.server import CloudResult, ServerCore
+from rolling_bonxai.pipeline.source import Frame
 from rolling_bonxai.types import ChunkKey
 
 __all__ = [
@@ -45,7 +52,10 @@ __all__ = [
     "RevisitResult",
     "RunSummary",
     "ScanReport",
+    "SimulatedDrive",
+    "current_rss_bytes",
     "demo_params",
+    "peak_rss_bytes",
     "prepare_demo_output",
     "run_demo",
     "run_replay",
@@ -75,54 +85,7 @@ def _never() -> bool:
 
 
 # --------------------------------------------------------------------------------------------
-# process memory
-
-
-def peak_rss_bytes() -> int:
-    """Peak resident set size of this process, bytes (``getrusage``'s ``ru_maxrss``)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return int(peak) if sys.platform == "darwin" else int(peak) * 1024
-
-
-def current_rss_bytes() -> int:
-    """Current resident set size, bytes (``/proc/self/statm``; the peak where unavailable)."""
-    try:
-        with Path("/proc/self/statm").open("rb") as f:
-            fields = f.read().split()
-        return int(fields[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return peak_rss_bytes()
-
-
-# --------------------------------------------------------------------------------------------
 # results
-
-
-@dataclass(frozen=True, slots=True)
-class ScanReport:
-    """Progress after one scan (handed to ``on_scan``).
-
-    Attributes:
-        scan: Scans done so far (1-based).
-        total_scans: Scans planned.
-        distance_m: Distance travelled so far, metres.
-        total_distance_m: Distance planned, metres.
-        points: Points inserted so far.
-        points_per_s: Points per second of insert time so far.
-        insert_ms: Duration of this scan's insert, milliseconds.
-        active_chunks: Chunks in memory.
-        pending_saves: Saves in flight.
-    """
-
-    scan: int
-    total_scans: int
-    distance_m: float
-    total_distance_m: float
-    points: int
-    points_per_s: float
-    insert_ms: float
-    active_chunks: int
-    pending_saves: int
 
 
 @dataclass(slots=True)
@@ -153,37 +116,6 @@ class RevisitResult:
 
 
 @dataclass(slots=True)
-class RunSummary:
-    """Figures of one mapping run (demo or replay); ``summary.json`` holds ``asdict`` of it."""
-
-    scans: int = 0
-    distance_m: float = 0.0
-    points: int = 0
-    wall_s: float = 0.0
-    insert_s: float = 0.0
-    points_per_s: float = 0.0
-    mean_insert_ms: float = 0.0
-    worst_insert_ms: float = 0.0
-    chunks_saved: int = 0
-    chunks_loaded: int = 0
-    chunks_on_disk: int = 0
-    bytes_written: int = 0
-    bytes_read: int = 0
-    save_mb_per_s: float = 0.0
-    load_mb_per_s: float = 0.0
-    peak_rss_bytes: int = 0
-    map_memory_bytes: int = 0
-    peak_map_memory_bytes: int = 0
-    dropped_points: int = 0
-    corrupt_chunks: int = 0
-    quarantined_files: int = 0
-    failed_saves: int = 0
-    interrupted: bool = False
-    store: str = ""
-    touched_chunks: list[ChunkKey] = field(default_factory=list)
-
-
-@dataclass(slots=True)
 class DemoResult:
     """What :func:`run_demo` produced.
 
@@ -211,97 +143,6 @@ class DemoResult:
         doc["pictures"] = [str(p) for p in self.pictures]
         doc["notes"] = list(self.notes)
         return doc
-
-
-# --------------------------------------------------------------------------------------------
-# the run loop shared by demo and replay
-
-
-class _Recorder:
-    """Accumulates per-scan figures and the set of chunks the run changed."""
-
-    def __init__(self, touched_file: Path | None) -> None:
-        self.started = time.perf_counter()
-        self.insert_s: list[float] = []
-        self.points = 0
-        self.distance_m: list[float] = []
-        self.map_memory: list[int] = []
-        self.rss: list[int] = []
-        self.touched: set[ChunkKey] = set()
-        self._touched_file = touched_file.open("w", encoding="ascii") if touched_file else None
-
-    def record(self, rm: Any, n_points: int, insert_s: float, distance_m: float) -> None:
-        self.insert_s.append(insert_s)
-        self.points += n_points
-        self.distance_m.append(distance_m)
-        self.map_memory.append(int(rm.stats().occupancy.total_memory_bytes))
-        self.rss.append(current_rss_bytes())
-        new = [k for k in rm.dirty_chunks() if k not in self.touched]
-        if new:
-            self.touched.update(new)
-            if self._touched_file is not None:
-                self._touched_file.writelines(f"{x} {y} {z}\n" for x, y, z in new)
-                self._touched_file.flush()
-
-    def report(self, rm: Any, total_scans: int, total_distance_m: float) -> ScanReport:
-        stats = rm.stats()
-        busy = sum(self.insert_s)
-        return ScanReport(
-            scan=len(self.insert_s),
-            total_scans=total_scans,
-            distance_m=self.distance_m[-1] if self.distance_m else 0.0,
-            total_distance_m=total_distance_m,
-            points=self.points,
-            points_per_s=self.points / busy if busy > 0 else 0.0,
-            insert_ms=self.insert_s[-1] * 1e3 if self.insert_s else 0.0,
-            active_chunks=stats.active_chunks,
-            pending_saves=stats.pending_saves,
-        )
-
-    def close(self) -> None:
-        if self._touched_file is not None:
-            self._touched_file.close()
-            self._touched_file = None
-
-    def summary(self, rm: Any, interrupted: bool) -> RunSummary:
-        """Figures after ``rm`` was closed (every save done)."""
-        stats = rm.stats()
-        io = stats.io
-        busy = float(sum(self.insert_s))
-        store = rm.store
-        out = RunSummary(
-            scans=len(self.insert_s),
-            distance_m=self.distance_m[-1] if self.distance_m else 0.0,
-            points=self.points,
-            wall_s=time.perf_counter() - self.started,
-            insert_s=busy,
-            points_per_s=self.points / busy if busy > 0 else 0.0,
-            mean_insert_ms=1e3 * busy / len(self.insert_s) if self.insert_s else 0.0,
-            worst_insert_ms=1e3 * max(self.insert_s) if self.insert_s else 0.0,
-            chunks_saved=stats.chunks_saved,
-            chunks_loaded=stats.chunks_loaded,
-            chunks_on_disk=len(store.keys()) if store is not None else 0,
-            peak_rss_bytes=peak_rss_bytes(),
-            map_memory_bytes=self.map_memory[-1] if self.map_memory else 0,
-            peak_map_memory_bytes=max(self.map_memory, default=0),
-            dropped_points=stats.dropped_points,
-            corrupt_chunks=stats.corrupt_chunks,
-            failed_saves=stats.failed_saves,
-            interrupted=interrupted,
-            store=str(store.root) if store is not None else "",
-            touched_chunks=sorted(self.touched),
-        )
-        if io is not None:
-            out.bytes_written = io.bytes_written
-            out.bytes_read = io.bytes_read
-            out.quarantined_files = io.quarantined
-            out.save_mb_per_s = _mb_per_s(io.bytes_written, io.save_seconds)
-            out.load_mb_per_s = _mb_per_s(io.bytes_read, io.load_seconds)
-        return out
-
-
-def _mb_per_s(n_bytes: int, seconds: float) -> float:
-    return n_bytes / 1e6 / seconds if seconds > 0 else 0.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,7 +284,6 @@ def run_demo(
     """
     from rolling_bonxai import sim
     from rolling_bonxai.grid import warmup
-    from rolling_bonxai.rolling_map import RollingOccupancyMap
 
     params = demo_params(config)
     stale = prepare_demo_output(config.out_dir)
@@ -472,34 +312,26 @@ def run_demo(
         f"chunks are saved to {config.store_dir}"
     )
 
-    recorder = _Recorder(config.out_dir / "touched_chunks.txt")
+    source = SimulatedDrive(world, poses, config)
+    region = _start_region(params, poses[0])
     snapshots: dict[ChunkKey, tuple[NDArray[np.int32], NDArray[np.int32]]] = {}
-    interrupted = False
-    try:
-        with RollingOccupancyMap(params) as rm:
-            start_key = _key(rm.coordinate_system.chunk_from_point(poses[0][:3, 3]))
-            region = [(start_key[0] + dx, start_key[1] + dy, start_key[2])
-                      for dx in (-1, 0, 1) for dy in (-1, 0, 1)]  # fmt: skip
-            for i in range(n_scans):
-                if should_stop():
-                    interrupted = True
-                    break
-                pose = poses[i]
-                points = sim.spinning_lidar(
-                    world, pose, rows=config.rows, cols=config.cols, max_range_m=config.max_range_m
-                )
-                update = rm.insert_point_cloud(points, pose[:3, 3])
-                recorder.record(rm, points.shape[0], update.duration_s, float(distances[i]))
-                _snapshot_region(rm, region, snapshots)
-                if on_scan is not None:
-                    on_scan(recorder.report(rm, n_scans, float(distances[-1])))
-            if interrupted:
-                notify("stopping: saving every chunk in memory")
-    finally:
-        recorder.close()
-    summary = recorder.summary(rm, interrupted)
+    core = ServerCore(params, deterministic=True)
+
+    def snapshot(frame: Frame, result: CloudResult) -> None:
+        _snapshot_region(core.map, region, snapshots)
+
+    summary, recorder = run_mapping(
+        source,
+        core,
+        recorder=Recorder(config.out_dir / "touched_chunks.txt"),
+        total_distance_m=float(distances[-1]),
+        on_scan=on_scan,
+        on_cloud=snapshot,
+        notify=notify,
+        should_stop=should_stop,
+    )
     result = DemoResult(summary, None, [], [], config.out_dir / "summary.json")
-    if not interrupted:
+    if not summary.interrupted:
         positions = poses[: summary.scans, :3, 3]
         if config.pictures:
             _draw_pictures(config, params, positions, recorder, result, notify)
@@ -510,6 +342,55 @@ def run_demo(
             summary.interrupted = True
     _write_json(result.summary_path, result.to_json())
     return result
+
+
+class SimulatedDrive:
+    """The demo's spinning lidar along the city path, as a mapping source.
+
+    Clouds are in the sensor frame with their pose attached, 10 Hz stamps from zero.
+    """
+
+    offline = True
+
+    def __init__(self, world: Any, poses: NDArray[np.float64], config: DemoConfig) -> None:
+        self._world = world
+        self._poses = poses
+        self._config = config
+
+    @property
+    def total_frames(self) -> int:
+        """Scans of the drive."""
+        return int(self._poses.shape[0])
+
+    def describe(self) -> str:
+        """One line: the simulated sensor."""
+        return f"simulated {self._config.rows}x{self._config.cols} lidar, {self.total_frames} scans"
+
+    def __iter__(self) -> Iterator[Frame]:
+        from rolling_bonxai import sim
+
+        config = self._config
+        for index, pose in enumerate(self._poses):
+            world_points = sim.spinning_lidar(
+                self._world,
+                pose,
+                rows=config.rows,
+                cols=config.cols,
+                max_range_m=config.max_range_m,
+            )
+            sensor_points = (world_points - pose[:3, 3]) @ pose[:3, :3]
+            yield Frame(sensor_points, "sensor", index * 100_000_000, pose, index=index)
+
+
+def _start_region(params: RollingParams, start_pose: NDArray[np.float64]) -> list[ChunkKey]:
+    """The start chunk and its horizontal neighbours (what the revisit check compares)."""
+    from rolling_bonxai.chunks import ChunkCoordinateSystem
+
+    coords = ChunkCoordinateSystem(
+        params.occupancy.resolution, params.rolling.coordinate_system.chunk_size
+    )
+    x, y, z = _key(coords.chunk_from_point(start_pose[:3, 3]))
+    return [(x + dx, y + dy, z) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
 
 
 def _key(chunk: NDArray[Any]) -> ChunkKey:
@@ -608,7 +489,7 @@ def _draw_pictures(
     config: DemoConfig,
     params: RollingParams,
     positions: NDArray[np.float64],
-    recorder: _Recorder,
+    recorder: Recorder,
     result: DemoResult,
     notify: Notify,
 ) -> None:
@@ -741,36 +622,30 @@ def run_replay(
         ValueError: a malformed dataset folder or PCD file.
     """
     from rolling_bonxai.adapters import ScanDataset
+    from rolling_bonxai.adapters.pcd import ScanFolderSource
     from rolling_bonxai.grid import warmup
-    from rolling_bonxai.rolling_map import RollingOccupancyMap
 
     dataset = ScanDataset(
-        config.folder, poses=config.poses, sensor_in_body_m=config.sensor_in_body_m
+        config.folder, poses=config.poses, frame="body", sensor_in_body_m=config.sensor_in_body_m
     )
-    n_scans = len(dataset) if config.max_scans is None else min(len(dataset), config.max_scans)
-    origins = dataset.poses[:n_scans, :3, 3]
-    steps = np.linalg.norm(np.diff(origins, axis=0), axis=1)
-    distances = np.concatenate([[0.0], np.cumsum(steps)])
-    store = config.params.rolling.storage.full_save_folder_path
-    io = config.params.rolling.asyncio.enable_io
+    source = ScanFolderSource(dataset, max_scans=config.max_scans)
+    params = config.params
+    if config.max_range_m is not None:
+        params = params.with_overrides(**{"sensor_model.max_range": config.max_range_m})
+    store = params.rolling.storage.full_save_folder_path
+    io = params.rolling.asyncio.enable_io
+    distance = source.path_length_m()
     notify(
-        f"replaying {n_scans} scans ({float(distances[-1]):.0f} m) from {config.folder}; "
+        f"replaying {source.describe()} ({distance:.0f} m); "
         + (f"chunks are saved to {store}" if io else "no disk I/O (sliding window)")
     )
     warmup()
-    recorder = _Recorder(None)
-    interrupted = False
-    with RollingOccupancyMap(config.params) as rm:
-        for i in range(n_scans):
-            if should_stop():
-                interrupted = True
-                break
-            scan = dataset[i]
-            update = rm.insert_point_cloud(scan.points, scan.origin, config.max_range_m)
-            recorder.record(rm, scan.points.shape[0], update.duration_s, float(distances[i]))
-            if on_scan is not None:
-                on_scan(recorder.report(rm, n_scans, float(distances[-1])))
-        if interrupted:
-            notify("stopping: saving every chunk in memory")
-    recorder.close()
-    return recorder.summary(rm, interrupted)
+    summary, _ = run_mapping(
+        source,
+        ServerCore(params, deterministic=True),
+        total_distance_m=distance,
+        on_scan=on_scan,
+        notify=notify,
+        should_stop=should_stop,
+    )
+    return summary

@@ -61,6 +61,8 @@ _MAX_SEARCH_RADIUS = 16
 _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
+MAX_RESIDENT_CHUNKS = 4096
+"""Most chunks ``make_resident`` loads at once."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -246,6 +248,7 @@ class RollingOccupancyMap:
         self._metadata = _StoreMetadata(self._store)
         self._active: dict[ChunkKey, bool] = {}  # chunk in memory -> dirty
         self._wanted: set[ChunkKey] = set()
+        self._pinned: set[ChunkKey] = set()  # made resident on request, beyond the policy
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
         self._ready: list[LoadResult] = []  # finished loads not merged yet
@@ -426,7 +429,7 @@ class RollingOccupancyMap:
         """Bring the active set in line with the policy. Returns (created, evicted, requested)."""
         ctx = self._context(position)
         wanted = wanted_chunks(self._policy, ctx, _search_radius(self._policy, ctx.current_chunk))
-        self._wanted = {key for key, _ in wanted}
+        self._wanted = {key for key, _ in wanted} | self._pinned
         evicted = self._evict([key for key in self._active if key not in self._wanted])
         if self._io is not None:
             for key in [k for k in self._pending if k not in self._wanted]:
@@ -434,25 +437,29 @@ class RollingOccupancyMap:
                     self._pending.discard(key)
         created = requested = 0
         for key, priority in wanted:
-            if key in self._active or key in self._pending:
-                continue
-            if key in self._evicting:  # left and came back before its cells were taken out
-                self._active[key] = self._evicting.pop(key)
-                continue
-            if self._io is not None and self._io.on_disk(key):
-                if self._is_stale_on_disk(key, ctx):
-                    self._io.set_aside(key, "stale")
-                    self._active[key] = False  # a fresh chunk replaces the stale file
-                    created += 1
-                    continue
-                is_reference = key == ctx.current_chunk
-                self._io.request_load(key, _REFERENCE_PRIORITY if is_reference else priority)
-                self._pending.add(key)
-                requested += 1
-            else:
-                self._active[key] = False
-                created += 1
+            is_reference = key == ctx.current_chunk
+            outcome = self._bring_in(key, _REFERENCE_PRIORITY if is_reference else priority, ctx)
+            created += outcome == "created"
+            requested += outcome == "requested"
         return created, evicted, requested
+
+    def _bring_in(self, key: ChunkKey, priority: float, ctx: PolicyContext) -> str:
+        """Make ``key`` active or on its way: ``created``, ``requested`` or ``present``."""
+        if key in self._active or key in self._pending:
+            return "present"
+        if key in self._evicting:  # left and came back before its cells were taken out
+            self._active[key] = self._evicting.pop(key)
+            return "present"
+        if self._io is not None and self._io.on_disk(key):
+            if self._is_stale_on_disk(key, ctx):
+                self._io.set_aside(key, "stale")
+                self._active[key] = False  # a fresh chunk replaces the stale file
+                return "created"
+            self._io.request_load(key, priority)
+            self._pending.add(key)
+            return "requested"
+        self._active[key] = False
+        return "created"
 
     def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
         """The temporal policy's "too old", judged on the file on disk.
@@ -669,6 +676,71 @@ class RollingOccupancyMap:
             done = self._io.wait_for_loads(timeout_s=timeout_s)
         self._merge_finished_loads(math.inf)
         return done
+
+    def make_resident(
+        self,
+        lo_m: ArrayLike,
+        hi_m: ArrayLike,
+        *,
+        wait: bool = True,
+        timeout_s: float | None = None,
+    ) -> list[ChunkKey]:
+        """Load every chunk overlapping the box [lo_m, hi_m] and keep it in memory.
+
+        The chunks stay resident, whatever the loading policy says, until
+        :meth:`release_resident`. A planner or a tool can so query a saved area without
+        driving there (a reopened map otherwise looks empty until the robot moves).
+
+        Args:
+            lo_m: (3,) lower corner of the box, map frame, metres.
+            hi_m: (3,) upper corner, metres (each component >= ``lo_m``'s).
+            wait: Block until the chunks are loaded.
+            timeout_s: Give up waiting after this long (None: no limit).
+
+        Returns:
+            The chunks made resident, sorted.
+
+        Raises:
+            ValueError: a malformed box, or one of more than ``MAX_RESIDENT_CHUNKS`` chunks.
+        """
+        self._check_open()
+        lo = np.asarray(lo_m, dtype=np.float64).reshape(-1)
+        hi = np.asarray(hi_m, dtype=np.float64).reshape(-1)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(np.r_[lo, hi])):
+            raise ValueError(f"the box corners must be 3 finite numbers, got {lo_m!r}, {hi_m!r}")
+        if np.any(hi < lo):
+            raise ValueError(f"the box's upper corner {hi.tolist()} is below {lo.tolist()}")
+        c_lo = self._coords.chunk_from_point(lo[None])[0].astype(np.int64)
+        c_hi = self._coords.chunk_from_point(hi[None])[0].astype(np.int64)
+        count = int(np.prod(c_hi - c_lo + 1))
+        if count > MAX_RESIDENT_CHUNKS:
+            raise ValueError(
+                f"the box covers {count} chunks, more than {MAX_RESIDENT_CHUNKS} fit in memory; "
+                "ask for a smaller box"
+            )
+        keys = [
+            (int(x), int(y), int(z))
+            for x in range(c_lo[0], c_hi[0] + 1)
+            for y in range(c_lo[1], c_hi[1] + 1)
+            for z in range(c_lo[2], c_hi[2] + 1)
+        ]
+        ctx = self._context(self._coords.chunk_center(self.current_chunk))
+        self._pinned.update(keys)
+        self._wanted.update(keys)
+        for key in keys:
+            self._bring_in(key, _REFERENCE_PRIORITY, ctx)
+        if wait and self._io is not None:
+            self._io.wait_for_loads(timeout_s=timeout_s)
+            self._merge_finished_loads(math.inf)
+        return sorted(keys)
+
+    def release_resident(self) -> None:
+        """Let the loading policy decide again about chunks made resident on request.
+
+        Chunks the policy does not want leave memory (saved if dirty) at the next
+        transition, as any other chunk would.
+        """
+        self._pinned.clear()
 
     def release_memory(self) -> int:
         """Free what memory can be freed without changing any chunk (no chunk turns dirty).

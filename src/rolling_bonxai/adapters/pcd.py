@@ -29,6 +29,7 @@ __all__ = [
     "PcdHeader",
     "Scan",
     "ScanDataset",
+    "ScanFolderSource",
     "read_kitti_poses",
     "read_pcd",
     "read_pcd_fields",
@@ -439,3 +440,74 @@ class ScanDataset:
     def __iter__(self) -> Iterator[Scan]:
         for i in range(len(self)):
             yield self[i]
+
+
+class ScanFolderSource:
+    """A :class:`ScanDataset` as a mapping source (frames in the body frame, poses known).
+
+    Args:
+        dataset: The folder (its ``frame`` must be ``"body"``).
+        start: Skip the first ``start`` scans.
+        max_scans: Stop after this many scans (None: all).
+        frame_id: Name of the body frame in the frames.
+    """
+
+    offline = True
+
+    def __init__(
+        self,
+        dataset: ScanDataset,
+        *,
+        start: int = 0,
+        max_scans: int | None = None,
+        frame_id: str = "body",
+    ) -> None:
+        if dataset.frame != "body":
+            raise ValueError("ScanFolderSource needs a dataset opened with frame='body'")
+        if start < 0:
+            raise ValueError(f"start must be >= 0, got {start}")
+        self.dataset = dataset
+        self.start = min(start, len(dataset))
+        stop = len(dataset) if max_scans is None else min(len(dataset), self.start + max_scans)
+        self.stop = stop
+        self.frame_id = frame_id
+
+    @property
+    def total_frames(self) -> int:
+        """Scans this source yields."""
+        return self.stop - self.start
+
+    def path_length_m(self) -> float:
+        """Length of the pose path over the scans yielded, metres."""
+        origins = self.dataset.poses[self.start : self.stop, :3, 3]
+        return float(np.linalg.norm(np.diff(origins, axis=0), axis=1).sum())
+
+    def describe(self) -> str:
+        """One line: which folder and scans."""
+        return f"{self.total_frames} scans of {self.dataset.folder}"
+
+    def __iter__(self) -> Iterator[Any]:
+        from rolling_bonxai.pipeline.source import BadItem, Frame
+
+        for index in range(self.start, self.stop):
+            stamp_ns = _scan_stamp_ns(self.dataset, index)
+            try:
+                scan = self.dataset[index]
+            except (OSError, ValueError) as err:
+                yield BadItem(index, stamp_ns, f"{self.dataset.scan_paths[index]}: {err}")
+                continue
+            yield Frame(
+                points=scan.points,
+                frame_id=self.frame_id,
+                stamp_ns=stamp_ns,
+                map_from_cloud=scan.world_from_body,
+                sensor_origin_m=scan.origin,
+                index=index,
+            )
+
+
+def _scan_stamp_ns(dataset: ScanDataset, index: int) -> int:
+    """Stamp of scan ``index``: ``times.txt`` when present, else 10 Hz from zero."""
+    if dataset.stamps_s is not None:
+        return round(float(dataset.stamps_s[index]) * 1e9)
+    return index * 100_000_000

@@ -177,6 +177,31 @@ class VoxelGrid:
             )
             k.rebuild_table(self._table, self._block_coords, self.block_count)
 
+    def shrink_to_fit(self) -> None:
+        """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
+
+        Cells are unchanged; the next growth starts again from this size.
+        """
+        used = self.block_count
+        capacity = max(8, used)
+        if capacity < self._block_coords.shape[0]:
+            self._block_coords = _regrow(self._block_coords, capacity, used)
+            self._logodds = _regrow(self._logodds, capacity, used)
+            self._mask = _regrow(self._mask, capacity, used)
+            self._touched = _regrow(self._touched, capacity, used)
+            self._touched_scan = _regrow(self._touched_scan, capacity, used)
+            self._endpoint_mask = _regrow(self._endpoint_mask, capacity, used)
+            self._scan_blocks = _regrow(self._scan_blocks, capacity, used)
+            self._shadow = _regrow(self._shadow, capacity, used)
+            self._shadow_scan = _regrow(self._shadow_scan, capacity, used)
+            self._shadow_blocks = _regrow(self._shadow_blocks, capacity, used)
+        table_size = _table_size_for(used)
+        if table_size < self._table.shape[0]:
+            self._table = np.full((table_size, 4), k.EMPTY_SLOT, dtype=np.int32)
+            k.rebuild_table(self._table, self._block_coords, used)
+        self._take_voxels = np.zeros((0, 3), dtype=np.int32)
+        self._take_values = np.zeros(0, dtype=np.int32)
+
     # ---------------------------------------------------------------------- reading
     def lookup(self, voxels: NDArray[np.int32]) -> tuple[NDArray[np.int32], NDArray[np.bool_]]:
         """Log-odds (0 where absent) and existence of each voxel.

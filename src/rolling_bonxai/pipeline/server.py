@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     from rolling_bonxai.adapters.pointcloud2 import PointCloud2
     from rolling_bonxai.adapters.tf import TfBuffer
 
-__all__ = ["CloudResult", "ServerCore", "ServerCounters"]
+__all__ = ["CloudResult", "ServerCore", "ServerCounters", "window_reach_m"]
 
 log = logging.getLogger(__name__)
 
@@ -131,10 +131,6 @@ class ServerCore:
         tf: TfBuffer | None = None,
         map_factory: Callable[..., RollingOccupancyMap] = RollingOccupancyMap,
     ) -> None:
-        if tf is None:
-            from rolling_bonxai.adapters.tf import TfBuffer
-
-            tf = TfBuffer()
         self._params = params
         self._tf = tf
         self._map = map_factory(params, deterministic=deterministic)
@@ -172,7 +168,11 @@ class ServerCore:
 
     @property
     def tf(self) -> TfBuffer:
-        """The TF buffer."""
+        """The TF buffer (created on first use: sources with poses never need one)."""
+        if self._tf is None:
+            from rolling_bonxai.adapters.tf import TfBuffer
+
+            self._tf = TfBuffer()
         return self._tf
 
     @property
@@ -199,7 +199,7 @@ class ServerCore:
     # ------------------------------------------------------------------- inputs
     def on_tf_message(self, message: Any, *, static: bool) -> None:
         """Ingest a ``tf2_msgs/TFMessage`` (``/tf`` or ``/tf_static``)."""
-        self._tf.ingest_tf_message(message, static=static)
+        self.tf.ingest_tf_message(message, static=static)
 
     def on_pointcloud2(self, cloud: PointCloud2, *, index: int = 0) -> CloudResult:
         """Decode a PointCloud2 and map it; a malformed cloud is counted and skipped."""
@@ -257,12 +257,12 @@ class ServerCore:
 
     def _lookup(self, cloud_frame: str, stamp_ns: int) -> NDArray[np.float64] | str:
         """map_from_cloud at ``stamp_ns``, or the reason it is not available."""
-        from rolling_bonxai.adapters.tf import TfError
-
         if cloud_frame.lstrip("/") == self.frame_id.lstrip("/"):
             return np.eye(4)
+        from rolling_bonxai.adapters.tf import TfError
+
         try:
-            transform = self._tf.lookup_transform(self.frame_id, cloud_frame, stamp_ns)
+            transform = self.tf.lookup_transform(self.frame_id, cloud_frame, stamp_ns)
         except TfError as err:
             return str(err)
         return np.asarray(transform.as_matrix(), dtype=np.float64)
@@ -382,26 +382,10 @@ def _transform(points: NDArray[Any], pose: NDArray[np.float64]) -> NDArray[np.fl
     return out
 
 
-def describe_window(params: RollingParams) -> tuple[float, str]:
-    """The guaranteed reach of the in-memory window from the sensor, metres, and a note.
+def window_reach_m(params: RollingParams) -> float:
+    """How far the in-memory window surely reaches from the sensor, metres (Chebyshev).
 
-    The sensor may stand anywhere in its reference chunk, so the window reaches at least
-    ``radius * chunk_size`` (Chebyshev) from it in every direction.
+    The sensor may stand anywhere in its reference chunk, so a neighbourhood of ``radius``
+    chunks reaches at least ``radius * chunk_size`` in every direction.
     """
-    chunk = params.rolling.coordinate_system.chunk_size
-    radius = params.rolling.loading_policy.radius
-    reach = radius * chunk
-    if radius == 0:
-        reach = 0.0
-    return reach, f"radius {radius} x {chunk:g} m chunks"
-
-
-def share_beyond(
-    points_m: NDArray[np.float64], origin: NDArray[np.float64], reach_m: float
-) -> float:
-    """Share of finite points farther than ``reach_m`` from ``origin`` (Chebyshev), 0..1."""
-    finite = points_m[np.all(np.isfinite(points_m), axis=1)]
-    if finite.shape[0] == 0:
-        return 0.0
-    far = np.max(np.abs(finite - origin), axis=1) > reach_m
-    return float(np.count_nonzero(far)) / float(finite.shape[0])
+    return params.rolling.loading_policy.radius * params.rolling.coordinate_system.chunk_size

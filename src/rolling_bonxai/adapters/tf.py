@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from rolling_bonxai.errors import RollingBonxaiError
 from rolling_bonxai.types import FloatArray
@@ -221,6 +221,15 @@ class Transform:
     def identity() -> Transform:
         """The identity transform."""
         return Transform(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+
+    @staticmethod
+    def from_xyz_xyzw(
+        translation: ArrayLike, rotation_xyzw: ArrayLike = (0.0, 0.0, 0.0, 1.0)
+    ) -> Transform:
+        """A transform from any array-likes: (3,) metres and an (x, y, z, w) quaternion."""
+        return Transform(
+            np.asarray(translation, dtype=np.float64), np.asarray(rotation_xyzw, dtype=np.float64)
+        )
 
     @staticmethod
     def from_matrix(matrix: NDArray[Any]) -> Transform:

@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from rich.console import Console
     from rich.progress import Progress, TaskID
 
+    from rolling_bonxai.config import RollingParams
     from rolling_bonxai.pipeline.run import RunSummary, ScanReport
 
 __all__ = ["app", "main"]
@@ -51,6 +52,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_show_locals=False,
+    rich_markup_mode=None,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
@@ -205,9 +207,11 @@ def _mb(n_bytes: int) -> str:
 
 def _summary_rows(s: RunSummary) -> list[tuple[str, str]]:
     return [
-        ("scans", f"{s.scans:,}"),
+        ("scans mapped / clouds read", f"{s.scans:,} / {s.clouds:,}"),
+        ("clouds without a transform / unreadable", f"{s.tf_failures:,} / {s.bad_clouds:,}"),
         ("distance", f"{s.distance_m:,.1f} m"),
         ("points", f"{s.points:,}"),
+        ("non-finite / outside z band", f"{s.points_nonfinite:,} / {s.points_outside_z:,}"),
         ("points/s (insert)", f"{s.points_per_s:,.0f}"),
         ("insert time mean / worst", f"{s.mean_insert_ms:.1f} / {s.worst_insert_ms:.1f} ms"),
         ("mapping wall time", f"{s.wall_s:,.1f} s"),
@@ -220,7 +224,7 @@ def _summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ("save / load throughput", f"{s.save_mb_per_s:,.1f} / {s.load_mb_per_s:,.1f} MB/s"),
         ("peak RSS", _mb(s.peak_rss_bytes)),
         ("map memory (last / peak)", f"{_mb(s.map_memory_bytes)} / {_mb(s.peak_map_memory_bytes)}"),
-        ("dropped points", f"{s.dropped_points:,}"),
+        ("dropped points (outside the window)", f"{s.dropped_points:,}"),
         ("corrupt chunk files", f"{s.corrupt_chunks:,} ({s.quarantined_files} quarantined)"),
         ("failed saves", f"{s.failed_saves:,}"),
     ]
@@ -352,15 +356,27 @@ class PoseFile(StrEnum):
 
 @app.command()
 def replay(
-    folder: Annotated[
-        Path,
+    paths: Annotated[
+        list[Path],
         typer.Argument(
-            help="Dataset folder holding Scans/*.pcd and <poses>_poses.txt.", exists=True
+            help="A dataset folder (Scans/*.pcd + <poses>_poses.txt), or one or more bags: "
+            "ROS 1 .bag files, ROS 2 bag folders (.db3 or .mcap storage, compressed too) "
+            "and bare .mcap files, merged in time order.",
+            exists=True,
         ),
     ],
     params: Annotated[
         Path | None,
         typer.Option(help="ROS 2 parameters YAML (see dump-params); default: the defaults."),
+    ] = None,
+    set_values: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a parameter without writing a YAML: KEY=VALUE with the dotted "
+            "key of dump-params, e.g. --set rolling.coordinate_system.chunk_size=4.0 "
+            "(repeatable; applied after --params).",
+        ),
     ] = None,
     out: Annotated[
         Path | None,
@@ -369,52 +385,117 @@ def replay(
             "rolling.asyncio.enable_io on."
         ),
     ] = None,
+    topic: Annotated[
+        str | None,
+        typer.Option(
+            help="PointCloud2 topic of the bags (default: topic_in, or the only PointCloud2 "
+            "topic there is; a wrong one lists the topics that are there)."
+        ),
+    ] = None,
+    start: Annotated[
+        int, typer.Option(help="Skip the first N clouds (resume an interrupted run).", min=0)
+    ] = 0,
+    scans: Annotated[int | None, typer.Option(help="Map at most N clouds.", min=1)] = None,
+    skip_bad: Annotated[
+        bool,
+        typer.Option(
+            "--skip-bad", help="Count an unreadable cloud and go on, instead of stopping."
+        ),
+    ] = False,
+    out_bag: Annotated[
+        Path | None,
+        typer.Option(
+            help="Record the node's output topics (occupied voxels, chunk markers, stats, "
+            "transition state) into this new .mcap file, as the live node publishes them."
+        ),
+    ] = None,
     poses: Annotated[
-        PoseFile, typer.Option(help="Pose file: optimized or odom.")
+        PoseFile, typer.Option(help="Pose file of a dataset folder: optimized or odom.")
     ] = PoseFile.optimized,
     sensor_in_body: Annotated[
         tuple[float, float, float],
-        typer.Option(help="Sensor origin in the body frame, metres (x y z)."),
+        typer.Option(help="Sensor origin in a dataset folder's body frame, metres (x y z)."),
     ] = (0.0, 0.0, 0.0),
     max_range: Annotated[
-        float | None, typer.Option(help="Mapping range, metres (default: sensor_model.max_range).")
+        float | None,
+        typer.Option(help="Mapping range, metres (sets sensor_model.max_range)."),
     ] = None,
-    scans: Annotated[int | None, typer.Option(help="Map only the first N scans.", min=1)] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Map a folder of PCD keyframe scans with KITTI poses (e.g. the HKU Livox Avia sets).
+    """Map recorded data: a folder of PCD scans with KITTI poses, or ROS bags.
 
-    Points are transformed to the world frame by their pose; the sensor origin is the pose
-    applied to --sensor-in-body. Ctrl-C or SIGTERM stops cleanly after saving every chunk
-    (exit 130 / 143).
+    Bags give the clouds (--topic) and their poses from /tf and /tf_static at each cloud's
+    stamp. Offline runs wait for chunk loads, so the same data always gives the same map.
+    Ctrl-C or SIGTERM stops cleanly after saving every chunk (exit 130 / 143) and says how
+    many clouds were mapped; --start resumes.
     """
-    from rolling_bonxai.config import RollingParams, load_params
-    from rolling_bonxai.demo import ReplayConfig, run_replay
+    from rolling_bonxai.replay import ReplayConfig, run_replay
 
     err, console = _stderr(), _stdout()
     with _mapped_errors():
-        rolling_params = load_params(params) if params is not None else RollingParams()
+        overrides = _parse_set(set_values or [])
         if out is not None:
-            rolling_params = rolling_params.with_overrides(
-                **{
-                    "rolling.storage.full_save_folder_path": str(out),
-                    "rolling.asyncio.enable_io": True,
-                }
-            )
+            overrides["rolling.storage.full_save_folder_path"] = str(out)
+            overrides["rolling.asyncio.enable_io"] = True
+        if max_range is not None:
+            overrides["sensor_model.max_range"] = max_range
+        rolling_params = _load_params(params, overrides)
         config = ReplayConfig(
-            folder=folder,
+            paths=paths,
             params=rolling_params,
+            topic=topic,
+            start=start,
+            max_scans=scans,
+            skip_bad=skip_bad,
+            out_bag=out_bag,
             poses=poses.value,
             sensor_in_body_m=sensor_in_body,
-            max_scans=scans,
-            max_range_m=max_range,
         )
         with _StopSignals() as stop:
-            summary = _run_stoppable(err, stop, quiet, lambda **hooks: run_replay(config, **hooks))
+            result = _run_stoppable(err, stop, quiet, lambda **hooks: run_replay(config, **hooks))
+    summary = result.summary
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)
+        console.print(f"resume with --start {start + summary.clouds}", highlight=False)
         raise typer.Exit(stop.exit_code)
-    _print_summary(console, f"rolling-bonxai replay of {folder}", summary)
+    _print_summary(console, f"rolling-bonxai replay of {result.source}", summary)
+    if result.recorded:
+        total = sum(result.recorded.values())
+        console.print(f"recorded {total} output messages to {out_bag}", highlight=False)
+    if summary.scans == 0 and summary.clouds > 0:
+        raise _fail(
+            f"no cloud could be mapped ({summary.tf_failures} without a transform, "
+            f"{summary.bad_clouds} unreadable); check frame_id and the TF in the bags",
+            EXIT_FAILED,
+        )
+
+
+def _parse_set(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` overrides; values are read as YAML scalars (``4.0``, ``true``, ``"x"``)."""
+    import yaml
+
+    from rolling_bonxai.errors import ConfigError
+
+    overrides: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set frame_id=odom")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as err:
+            raise ConfigError(f"--set {key}: cannot read the value {text!r}: {err}") from None
+        if isinstance(value, (dict, list)):
+            raise ConfigError(f"--set {key}: give one value, not a YAML {type(value).__name__}")
+        overrides[key.strip()] = value
+    return overrides
+
+
+def _load_params(path: Path | None, overrides: dict[str, object]) -> RollingParams:
+    from rolling_bonxai.config import RollingParams, load_params
+
+    base = load_params(path) if path is not None else RollingParams()
+    return base.with_overrides(**overrides) if overrides else base
 
 
 def _run_stoppable(

@@ -1,4 +1,4 @@
-"""The logic behind the CLI's mapping runs: the simulated city demo and PCD replay.
+"""The logic behind the CLI's demo: a simulated city drive, pictures and a revisit check.
 
 Everything here is library code: it never prints, never exits and never installs signal
 handlers. Progress and notes go to callbacks, a stop request comes in through
@@ -8,8 +8,8 @@ results come back as dataclasses that the CLI renders.
 * :func:`run_demo` flies a simulated spinning lidar through :func:`rolling_bonxai.sim.city_world`
   with disk persistence on, writes pictures and ``summary.json``, then reopens the saved map
   and checks that an area mapped early comes back bit-identical (the *revisit check*).
-* :func:`run_replay` maps a folder of PCD keyframes with KITTI poses
-  (:class:`rolling_bonxai.adapters.ScanDataset`).
+* replay (PCD folders and bags) is in :mod:`rolling_bonxai.replay`; both run the one
+  mapping loop of :mod:`rolling_bonxai.pipeline`.
 * the read-only folder tools (inspect, export) are in :mod:`rolling_bonxai.folder_tools`.
 """
 
@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,7 +48,6 @@ __all__ = [
     "DEMO_MARKER",
     "DemoConfig",
     "DemoResult",
-    "ReplayConfig",
     "RevisitResult",
     "RunSummary",
     "ScanReport",
@@ -58,7 +57,6 @@ __all__ = [
     "peak_rss_bytes",
     "prepare_demo_output",
     "run_demo",
-    "run_replay",
 ]
 
 log = logging.getLogger(__name__)
@@ -572,80 +570,3 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     tmp.replace(path)
-
-
-# --------------------------------------------------------------------------------------------
-# replay
-
-
-@dataclass(frozen=True, slots=True)
-class ReplayConfig:
-    """Settings of :func:`run_replay`.
-
-    Attributes:
-        folder: Dataset folder with ``Scans/*.pcd`` and ``<poses>_poses.txt``.
-        params: Map parameters.
-        poses: ``"optimized"`` or ``"odom"`` pose file.
-        sensor_in_body_m: Sensor origin in the body frame, metres.
-        max_scans: Stop after this many scans (None: all).
-        max_range_m: Mapping range, metres (None: ``sensor_model.max_range``).
-    """
-
-    folder: Path
-    params: RollingParams
-    poses: Literal["optimized", "odom"] = "optimized"
-    sensor_in_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    max_scans: int | None = None
-    max_range_m: float | None = None
-
-
-def run_replay(
-    config: ReplayConfig,
-    *,
-    on_scan: OnScan | None = None,
-    notify: Notify = _ignore,
-    should_stop: ShouldStop = _never,
-) -> RunSummary:
-    """Map every scan of a PCD keyframe folder (in order) and close the map.
-
-    Args:
-        config: Dataset and parameters.
-        on_scan: Called after every scan with the progress so far.
-        notify: Receives one-line messages meant for the user.
-        should_stop: Polled between scans; True stops cleanly (everything is saved).
-
-    Returns:
-        The run's figures (distance = path length of the poses).
-
-    Raises:
-        RollingBonxaiError: bad parameters or storage failures.
-        ValueError: a malformed dataset folder or PCD file.
-    """
-    from rolling_bonxai.adapters import ScanDataset
-    from rolling_bonxai.adapters.pcd import ScanFolderSource
-    from rolling_bonxai.grid import warmup
-
-    dataset = ScanDataset(
-        config.folder, poses=config.poses, frame="body", sensor_in_body_m=config.sensor_in_body_m
-    )
-    source = ScanFolderSource(dataset, max_scans=config.max_scans)
-    params = config.params
-    if config.max_range_m is not None:
-        params = params.with_overrides(**{"sensor_model.max_range": config.max_range_m})
-    store = params.rolling.storage.full_save_folder_path
-    io = params.rolling.asyncio.enable_io
-    distance = source.path_length_m()
-    notify(
-        f"replaying {source.describe()} ({distance:.0f} m); "
-        + (f"chunks are saved to {store}" if io else "no disk I/O (sliding window)")
-    )
-    warmup()
-    summary, _ = run_mapping(
-        source,
-        ServerCore(params, deterministic=True),
-        total_distance_m=distance,
-        on_scan=on_scan,
-        notify=notify,
-        should_stop=should_stop,
-    )
-    return summary

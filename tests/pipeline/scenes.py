@@ -26,7 +26,8 @@ def loop_poses(n: int, radius_m: float = 3.0, laps: float = 1.0) -> list[np.ndar
 def sensor_points(pose: np.ndarray, seed: int) -> np.ndarray:
     """(N, 3) points of walls 1.5 m around the sensor, in the sensor frame."""
     world = ring_scan(pose[:3, 3], 1.5, n=400, seed=seed)
-    return (world - pose[:3, 3]) @ pose[:3, :3]
+    points: np.ndarray = (world - pose[:3, 3]) @ pose[:3, :3]
+    return points
 
 
 class LoopSource:

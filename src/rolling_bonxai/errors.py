@@ -6,7 +6,15 @@ arguments to a function raise the built-in ``ValueError`` instead.
 
 from __future__ import annotations
 
-__all__ = ["ChunkFormatError", "ConfigError", "RollingBonxaiError", "StorageError"]
+__all__ = [
+    "BagError",
+    "BagReadError",
+    "BagTopicError",
+    "ChunkFormatError",
+    "ConfigError",
+    "RollingBonxaiError",
+    "StorageError",
+]
 
 
 class RollingBonxaiError(Exception):
@@ -23,3 +31,40 @@ class StorageError(RollingBonxaiError):
 
 class ChunkFormatError(StorageError):
     """A chunk or grid file/buffer that cannot be decoded (truncated, bad header, mismatch)."""
+
+
+class BagError(RollingBonxaiError):
+    """A recorded bag (ROS 1 ``.bag``, ROS 2 bag folder, ``.mcap``) that cannot be used."""
+
+
+class BagReadError(BagError):
+    """A bag that cannot be opened or read, or a message in it that cannot be decoded.
+
+    The message names the file and, for one bad message, its topic, index and log time.
+
+    Attributes:
+        recoverable: True for one message that cannot be decoded (the reader can go on past
+            it), False when the bag itself cannot be read (further).
+        topic: Topic of the bad message, or None.
+        index: Index of the bad message on its topic (0-based), or None.
+        stamp_ns: Log time of the bad message, ns, or None.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        recoverable: bool = False,
+        topic: str | None = None,
+        index: int | None = None,
+        stamp_ns: int | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.recoverable = recoverable
+        self.topic = topic
+        self.index = index
+        self.stamp_ns = stamp_ns
+
+
+class BagTopicError(BagError):
+    """The wanted topic is not in the bags; the message lists the PointCloud2 topics there."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,56 +190,65 @@ class _Builder:
         return t["tf2_msgs/msg/TFMessage"](transforms=transforms)
 
 
+@dataclass(frozen=True)
+class _Options:
+    topics: Sequence[str] | None
+    bad_clouds: Collection[int]
+
+
 def _messages(
-    scene: BagScene, builder: _Builder, topics: Sequence[str] | None
-) -> list[tuple[int, str, str, Any]]:
-    """``(log_ns, topic, msgtype, message)`` in log-time order, filtered by ``topics``."""
+    scene: BagScene, builder: _Builder, opts: _Options
+) -> list[tuple[int, str, str, Any, bool]]:
+    """``(log_ns, topic, msgtype, message, bad)`` in log-time order, filtered by topic."""
     out = []
     for log_ns, topic, index in scene.timeline():
-        if topics is not None and topic not in topics:
+        if opts.topics is not None and topic not in opts.topics:
             continue
+        bad = topic == scene.cloud_topic and index in opts.bad_clouds
         if topic == "/tf_static":
-            out.append((log_ns, topic, "tf2_msgs/msg/TFMessage", builder.tf([scene.static])))
+            msg = builder.tf([scene.static])
+            out.append((log_ns, topic, "tf2_msgs/msg/TFMessage", msg, bad))
         elif topic == "/tf":
             msg = builder.tf([scene.poses[index]])
-            out.append((log_ns, topic, "tf2_msgs/msg/TFMessage", msg))
+            out.append((log_ns, topic, "tf2_msgs/msg/TFMessage", msg, bad))
         elif topic == scene.cloud_topic:
             msg = builder.cloud(
                 scene.clouds[index], scene.cloud_stamps_ns[index], scene.sensor_frame
             )
-            out.append((log_ns, topic, "sensor_msgs/msg/PointCloud2", msg))
+            out.append((log_ns, topic, "sensor_msgs/msg/PointCloud2", msg, bad))
         else:
             one = np.zeros((1, 4), dtype=np.float32)
             msg = builder.cloud(one, log_ns, scene.sensor_frame)
-            out.append((log_ns, topic, "sensor_msgs/msg/PointCloud2", msg))
+            out.append((log_ns, topic, "sensor_msgs/msg/PointCloud2", msg, bad))
     return out
 
 
-def _write_ros1(path: Path, scene: BagScene, topics: Sequence[str] | None, lz4: bool) -> None:
+def _write_ros1(path: Path, scene: BagScene, opts: _Options, lz4: bool) -> None:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     store.register(get_types_from_msg(_TF2_MSG, "tf2_msgs/msg/TFMessage"))
-    messages = _messages(scene, _Builder(store), topics)
+    messages = _messages(scene, _Builder(store), opts)
     writer = Writer(path)
     if lz4:
         writer.set_compression(Writer.CompressionFormat.LZ4)
     with writer:
         connections: dict[str, Any] = {}
-        for log_ns, topic, msgtype, msg in messages:
+        for log_ns, topic, msgtype, msg, bad in messages:
             if topic not in connections:
                 latching = 1 if topic == "/tf_static" else None
                 connections[topic] = writer.add_connection(
                     topic, msgtype, typestore=store, latching=latching
                 )
-            writer.write(connections[topic], log_ns, store.serialize_ros1(msg, msgtype))
+            data = store.serialize_ros1(msg, msgtype)
+            writer.write(connections[topic], log_ns, data[: len(data) // 2] if bad else data)
 
 
 def _write_ros2(
     path: Path,
     scene: BagScene,
-    topics: Sequence[str] | None,
+    opts: _Options,
     storage: str,
     compression: str | None,
 ) -> None:
@@ -247,17 +256,18 @@ def _write_ros2(
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    messages = _messages(scene, _Builder(store), topics)
+    messages = _messages(scene, _Builder(store), opts)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     writer = Writer(path, version=9, storage_plugin=plugin)
     if compression is not None:
         writer.set_compression(CompressionMode[compression], CompressionFormat.ZSTD)
     with writer:
         connections: dict[str, Any] = {}
-        for log_ns, topic, msgtype, msg in messages:
+        for log_ns, topic, msgtype, msg, bad in messages:
             if topic not in connections:
                 connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(connections[topic], log_ns, store.serialize_cdr(msg, msgtype))
+            data = store.serialize_cdr(msg, msgtype)
+            writer.write(connections[topic], log_ns, data[: len(data) // 2] if bad else data)
 
 
 def write_bag(
@@ -266,6 +276,7 @@ def write_bag(
     fmt: str,
     *,
     topics: Sequence[str] | None = None,
+    bad_clouds: Collection[int] = (),
 ) -> Path:
     """Record ``scene`` at ``path`` in format ``fmt``.
 
@@ -275,28 +286,31 @@ def write_bag(
         scene: What to record.
         fmt: One of :data:`FORMATS`.
         topics: Record only these topics (default: all).
+        bad_clouds: Indices of clouds written cut to half their bytes (they fail to
+            deserialize; the bag itself stays readable).
 
     Returns:
         The path to open: the ``.bag`` file, the bag folder, or the ``.mcap`` file.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown bag format {fmt!r}; use one of {FORMATS}")
+    opts = _Options(topics, frozenset(bad_clouds))
     if fmt.startswith("ros1"):
         target = path if path.suffix == ".bag" else path.with_name(path.name + ".bag")
-        _write_ros1(target, scene, topics, lz4=fmt == "ros1_lz4")
+        _write_ros1(target, scene, opts, lz4=fmt == "ros1_lz4")
         return target
     if fmt == "mcap":
         target = path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             folder = Path(tmp) / "bag"
-            _write_ros2(folder, scene, topics, "mcap", "STORAGE")
+            _write_ros2(folder, scene, opts, "mcap", "STORAGE")
             shutil.move(folder / "bag.mcap", target)
         return target
     storage = "mcap" if "mcap" in fmt else "sqlite3"
     compression = None
     if fmt.endswith("_zstd"):
         compression = "FILE" if storage == "mcap" else "MESSAGE"
-    _write_ros2(path, scene, topics, storage, compression)
+    _write_ros2(path, scene, opts, storage, compression)
     return path
 
 

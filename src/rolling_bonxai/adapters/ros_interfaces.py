@@ -23,11 +23,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 __all__ = [
     "CHUNK_MARKER_NS",
     "MSG_DEFINITIONS",
     "OUTPUT_TOPICS",
+    "Cube",
     "OutputTopic",
     "QosSpec",
     "chunk_stats_msg",
@@ -333,7 +335,7 @@ def rolling_state_msg(stamp_ns: int, frame_id: str, state: str) -> Any:
     )
 
 
-Cube = tuple[int, Sequence[float], float, Sequence[float]]
+Cube = tuple[int, Sequence[float] | NDArray[np.floating[Any]], float, Sequence[float]]
 """(marker id, centre xyz in metres in the header frame, edge length in metres, rgba 0..1)."""
 
 

@@ -12,6 +12,7 @@ __all__ = [
     "BagTopicError",
     "ChunkFormatError",
     "ConfigError",
+    "MissingExtraError",
     "RollingBonxaiError",
     "StorageError",
 ]
@@ -31,6 +32,10 @@ class StorageError(RollingBonxaiError):
 
 class ChunkFormatError(StorageError):
     """A chunk or grid file/buffer that cannot be decoded (truncated, bad header, mismatch)."""
+
+
+class MissingExtraError(RollingBonxaiError):
+    """An optional dependency is not installed; the message names the extra."""
 
 
 class BagError(RollingBonxaiError):

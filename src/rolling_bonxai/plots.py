@@ -14,15 +14,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rolling_bonxai.errors import RollingBonxaiError
+from rolling_bonxai.errors import MissingExtraError
 
 __all__ = ["MissingExtraError", "plot_memory", "plot_saved_map", "require_matplotlib"]
 
 _MAX_GRID_LINES = 200  # above this many chunk lines per axis the grid is left out
-
-
-class MissingExtraError(RollingBonxaiError):
-    """An optional dependency is not installed; the message names the extra."""
 
 
 def require_matplotlib() -> Any:

@@ -450,3 +450,52 @@ def test_output_is_complete_after_an_exception_in_the_with_block(tmp_path: Path)
         raise KeyboardInterrupt
     with _open_any(path) as reader:
         assert reader.topics["/rolling_bonxai/chunk_stats"].msgcount == 1
+
+
+NO_ROSBAGS = r"""
+import importlib.abc
+import sys
+from pathlib import Path
+
+
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "rosbags":
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked)", name=name)
+        return None
+
+
+sys.meta_path.insert(0, Block())
+from rolling_bonxai.adapters.bag import BagSource, OutputBagWriter
+from rolling_bonxai.errors import MissingExtraError
+
+for make in (lambda: BagSource([Path("x.bag")], None), lambda: OutputBagWriter(Path("o.mcap"))):
+    try:
+        make()
+    except MissingExtraError as err:
+        assert "install rolling-bonxai[bag]" in str(err), str(err)
+    else:
+        raise SystemExit("no MissingExtraError")
+assert not [n for n in sys.modules if n.startswith("rosbags")]
+print("ok")
+"""
+
+
+def test_without_rosbags_the_module_imports_and_says_what_to_install(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    src = Path(__file__).resolve().parents[2] / "src"
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    proc = subprocess.run(
+        [sys.executable, "-c", NO_ROSBAGS],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip() == "ok"

@@ -136,7 +136,7 @@ class BagSource:
             damaged); the message names it.
         BagTopicError: ``cloud_topic`` is not a PointCloud2 topic of the bags (or None with
             zero or several of them); the message lists the PointCloud2 topics there.
-        ModuleNotFoundError: rosbags is missing (install ``rolling-bonxai[bag]``).
+        MissingExtraError: rosbags is missing (install ``rolling-bonxai[bag]``).
     """
 
     def __init__(self, paths: Sequence[Path], cloud_topic: str | None) -> None:

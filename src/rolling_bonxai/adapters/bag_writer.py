@@ -51,7 +51,7 @@ class OutputBagWriter:
 
     Raises:
         BagError: ``path`` exists already.
-        ModuleNotFoundError: rosbags is missing (install ``rolling-bonxai[bag]``).
+        MissingExtraError: rosbags is missing (install ``rolling-bonxai[bag]``).
     """
 
     def __init__(self, path: Path, *, compress: bool = False) -> None:

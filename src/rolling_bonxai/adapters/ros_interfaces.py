@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rolling_bonxai.errors import MissingExtraError
+
 __all__ = [
     "CHUNK_MARKER_NS",
     "MSG_DEFINITIONS",
@@ -181,15 +183,16 @@ def import_rosbags(module: str) -> Any:
         The module.
 
     Raises:
-        ModuleNotFoundError: rosbags is not installed; the message names the extra.
+        MissingExtraError: rosbags is not installed; the message names the extra.
     """
     import importlib
 
     try:
         return importlib.import_module(module)
-    except ModuleNotFoundError as err:
-        raise ModuleNotFoundError(
-            f"{module} is needed for bags and ROS messages: install rolling-bonxai[bag]"
+    except ImportError as err:
+        raise MissingExtraError(
+            f"rosbags is not installed ({module} is needed for bags and ROS messages): "
+            "install rolling-bonxai[bag]"
         ) from err
 
 

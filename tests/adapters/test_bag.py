@@ -159,6 +159,32 @@ def test_start_skips_clouds_but_keeps_every_tf(tmp_path: Path, scene: BagScene, 
         source.messages(start=-1)
 
 
+def test_tf_wait_holds_clouds_behind_the_tf_logged_just_after_them(tmp_path: Path) -> None:
+    # clouds logged 30 ms before their header stamp: the pose at the stamp comes later
+    scene = make_scene(n_clouds=4, points=5, latency_ns=-30_000_000)
+    path = write_bag(tmp_path / "early", scene, "ros2_mcap")
+
+    def order(wait_ns: int) -> list[tuple[str, int]]:
+        with BagSource([path], "/points") as source:
+            return [(m.topic, m.stamp_ns) for m in source.messages(tf_wait_ns=wait_ns)]
+
+    plain = order(0)
+    assert plain == [(g[0], g[1]) for g in expected(scene)]
+    held = order(50_000_000)
+    assert sorted(held) == sorted(plain)
+    for i, stamp in enumerate(scene.cloud_stamps_ns):
+        cloud_at = held.index(("/points", scene.cloud_log_ns[i]))
+        pose_at = held.index(("/tf", stamp))
+        assert pose_at < cloud_at  # the pose at the cloud's stamp is there before the cloud
+        assert plain.index(("/tf", stamp)) > plain.index(("/points", scene.cloud_log_ns[i]))
+    clouds = [t for t in held if t[0] == "/points"]
+    assert clouds == sorted(clouds)
+    # a short wait does not reach the pose 30 ms later
+    assert order(10_000_000) == plain
+    with BagSource([path], "/points") as source, pytest.raises(ValueError, match="tf_wait_ns"):
+        source.messages(tf_wait_ns=-1)
+
+
 def test_wrong_topic_lists_the_pointcloud2_topics(tmp_path: Path) -> None:
     scene = make_scene(n_clouds=4, points=5, other_clouds={"/os/points": 2})
     a = write_bag(tmp_path / "a", scene, "ros1")

@@ -9,7 +9,9 @@ deserialized rosbags message; turning them into points and poses is the job of
 Order of :meth:`BagSource.messages`: first every ``/tf_static`` message of every bag (static
 transforms hold at all times, so a cloud never waits for them), then ``/tf`` and the cloud
 topic interleaved in log-time order; on equal log times a TF message comes before a cloud
-and an earlier path before a later one. The same bags always give the same sequence.
+and an earlier path before a later one. ``tf_wait_ns`` holds each cloud back behind the TF
+logged shortly after it (the live node waits up to 0.1 s for TF). The same bags and
+arguments always give the same sequence.
 
 Errors: a bag that cannot be opened or read raises :class:`BagReadError` naming the file; a
 single message that cannot be deserialized raises :class:`BagReadError` naming its topic,
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +51,9 @@ from rolling_bonxai.errors import BagReadError, BagTopicError
 __all__ = [
     "POINTCLOUD2",
     "TF_MSGTYPES",
+    "TF_STATIC_TOPIC",
+    "TF_TIMEOUT_NS",
+    "TF_TOPIC",
     "BagMessage",
     "BagReadError",
     "BagSource",
@@ -64,6 +70,8 @@ TF_MSGTYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
 """Message types accepted on ``/tf`` and ``/tf_static``."""
 TF_TOPIC = "/tf"
 TF_STATIC_TOPIC = "/tf_static"
+TF_TIMEOUT_NS = 100_000_000
+"""The original node's TF lookup timeout (0.1 s), a sensible ``tf_wait_ns`` for replays."""
 
 _DAMAGED_HINT = (
     "the file is truncated or damaged (a recorder that was killed?); repair a copy with "
@@ -236,12 +244,17 @@ class BagSource:
             return (0, 0)
         return (min(starts), max(ends))
 
-    def messages(self, start: int = 0) -> Iterator[BagMessage]:
+    def messages(self, start: int = 0, *, tf_wait_ns: int = 0) -> Iterator[BagMessage]:
         """``/tf_static`` first, then ``/tf`` and the cloud topic in log-time order.
 
         Args:
             start: Skip the first ``start`` clouds (not even deserialized); every TF message
                 before them is still yielded, so a resumed run sees the same transforms.
+            tf_wait_ns: Hold each cloud back until every ``/tf`` message logged up to
+                ``wait`` ns after it has been yielded: the replay counterpart of the live
+                node's TF lookup timeout (:data:`TF_TIMEOUT_NS`, 0.1 s), for bags whose
+                transforms are logged a little after the clouds they place. Clouds keep
+                their order; 0 keeps plain log-time order.
 
         Returns:
             An iterator of :class:`BagMessage`. It raises :class:`BagReadError` for a
@@ -251,7 +264,9 @@ class BagSource:
         """
         if start < 0:
             raise ValueError(f"start must be >= 0, got {start}")
-        return _MessageIterator(self, start)
+        if tf_wait_ns < 0:
+            raise ValueError(f"tf_wait_ns must be >= 0, got {tf_wait_ns}")
+        return _MessageIterator(self, start, tf_wait_ns)
 
     def _connections(self, reader: Any, topics: set[str]) -> list[Any]:
         return [
@@ -308,12 +323,12 @@ class BagSource:
 class _MessageIterator(Iterator[BagMessage]):
     """The iterator of :meth:`BagSource.messages`; survives a message that fails to decode."""
 
-    def __init__(self, source: BagSource, start: int) -> None:
+    def __init__(self, source: BagSource, start: int, tf_wait_ns: int) -> None:
         self._source = source
         self._start = start
         tf_static = self._source._merged({TF_STATIC_TOPIC})
         dynamic = self._source._merged({TF_TOPIC, source.cloud_topic} - {TF_STATIC_TOPIC})
-        self._raw: Iterator[_Raw] = _chain(tf_static, dynamic)
+        self._raw: Iterator[_Raw] = _chain(tf_static, _hold_clouds(dynamic, tf_wait_ns))
         self._index: dict[str, int] = {}
 
     def __next__(self) -> BagMessage:
@@ -336,6 +351,19 @@ class _MessageIterator(Iterator[BagMessage]):
                     stamp_ns=raw.stamp_ns,
                 ) from err
             return BagMessage(raw.topic, raw.msgtype, raw.stamp_ns, message)
+
+
+def _hold_clouds(stream: Iterator[_Raw], wait_ns: int) -> Iterator[_Raw]:
+    """Delay each cloud past the TF messages logged at most ``wait_ns`` after it."""
+    pending: deque[_Raw] = deque()
+    for raw in stream:
+        while pending and pending[0].stamp_ns + wait_ns < raw.stamp_ns:
+            yield pending.popleft()
+        if raw.is_cloud:
+            pending.append(raw)
+        else:
+            yield raw
+    yield from pending
 
 
 def _chain(first: Iterator[_Raw], second: Iterator[_Raw]) -> Iterator[_Raw]:

@@ -301,8 +301,8 @@ def _occupied_cloud(stamp_ns: int) -> Any:
 T0 = 1_700_000_000_250_000_000
 
 
-def _record(path: Path) -> None:
-    with OutputBagWriter(path) as out:
+def _record(path: Path, compress: bool = False) -> None:
+    with OutputBagWriter(path, compress=compress) as out:
         for k in range(3):
             t = T0 + k * 1_000_000_000
             out.write("/rolling_bonxai/occupied_voxels", t, _occupied_cloud(t))
@@ -406,18 +406,21 @@ def test_output_mcap_reads_back_with_rosbags(tmp_path: Path) -> None:
         assert seen == 15
 
 
-def test_output_mcap_reads_back_with_the_mcap_library(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compress", [False, True])
+def test_output_mcap_reads_back_with_the_mcap_library(tmp_path: Path, compress: bool) -> None:
     mcap_reader = pytest.importorskip("mcap.reader")
     mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
 
     path = tmp_path / "out.mcap"
-    _record(path)
+    _record(path, compress)
     with path.open("rb") as stream:
         reader = mcap_reader.make_reader(
             stream, decoder_factories=[mcap_ros2_decoder.DecoderFactory()]
         )
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
+        compressions = {c.compression for c in summary.chunk_indexes}
+        assert compressions == ({"zstd"} if compress else {""})
         schemas = {s.name: s for s in summary.schemas.values()}
         for name in ri.MSG_DEFINITIONS:
             assert schemas[name].encoding == "ros2msg"

@@ -69,7 +69,9 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TF_MSGTYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
 """Message types accepted on ``/tf`` and ``/tf_static``."""
 TF_TOPIC = "/tf"
+"""Default topic of the dynamic transforms."""
 TF_STATIC_TOPIC = "/tf_static"
+"""Default topic of the static transforms."""
 TF_TIMEOUT_NS = 100_000_000
 """The original node's TF lookup timeout (0.1 s), a sensible ``tf_wait_ns`` for replays."""
 
@@ -137,6 +139,8 @@ class BagSource:
             log time (several bags of one run, or clouds and TF recorded apart).
         cloud_topic: The PointCloud2 topic to map; None takes the only PointCloud2 topic
             there is.
+        tf_topic: Topic of the dynamic transforms (tf2_msgs/TFMessage).
+        tf_static_topic: Topic of the static transforms.
 
     Raises:
         ValueError: ``paths`` is empty.
@@ -147,10 +151,21 @@ class BagSource:
         MissingExtraError: rosbags is missing (install ``rolling-bonxai[bag]``).
     """
 
-    def __init__(self, paths: Sequence[Path], cloud_topic: str | None) -> None:
+    def __init__(
+        self,
+        paths: Sequence[Path],
+        cloud_topic: str | None,
+        *,
+        tf_topic: str = TF_TOPIC,
+        tf_static_topic: str = TF_STATIC_TOPIC,
+    ) -> None:
         if not paths:
             raise ValueError("BagSource needs at least one bag path")
+        if tf_topic == tf_static_topic:
+            raise ValueError(f"tf_topic and tf_static_topic are both {tf_topic!r}")
         self.paths = [Path(p) for p in paths]
+        self.tf_topic = tf_topic
+        self.tf_static_topic = tf_static_topic
         self._readers: list[Any] = []
         try:
             for path in self.paths:
@@ -160,8 +175,13 @@ class BagSource:
         except BaseException:
             self.close()
             raise
-        if TF_TOPIC not in self._topics and TF_STATIC_TOPIC not in self._topics:
-            log.warning("%s: no /tf or /tf_static messages; clouds cannot be placed", self._names())
+        if tf_topic not in self._topics and tf_static_topic not in self._topics:
+            log.warning(
+                "%s: no %s or %s messages; clouds cannot be placed",
+                self._names(),
+                tf_topic,
+                tf_static_topic,
+            )
 
     @staticmethod
     def _open(path: Path) -> Any:
@@ -326,8 +346,8 @@ class _MessageIterator(Iterator[BagMessage]):
     def __init__(self, source: BagSource, start: int, tf_wait_ns: int) -> None:
         self._source = source
         self._start = start
-        tf_static = self._source._merged({TF_STATIC_TOPIC})
-        dynamic = self._source._merged({TF_TOPIC, source.cloud_topic} - {TF_STATIC_TOPIC})
+        tf_static = source._merged({source.tf_static_topic})
+        dynamic = source._merged({source.tf_topic, source.cloud_topic} - {source.tf_static_topic})
         self._raw: Iterator[_Raw] = _chain(tf_static, _hold_clouds(dynamic, tf_wait_ns))
         self._index: dict[str, int] = {}
 

@@ -240,6 +240,17 @@ def test_missing_path_and_non_bag_file(tmp_path: Path) -> None:
         BagSource([text], None)
     with pytest.raises(ValueError, match="at least one"):
         BagSource([], None)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    with pytest.raises(BagReadError, match=r"folder: not a ROS 2 bag folder \(no metadata"):
+        BagSource([folder], None)
+    for name in ("garbage.bag", "garbage.mcap", "garbage.db3"):
+        (tmp_path / name).write_bytes(b"not a bag at all" * 64)
+        with pytest.raises(BagReadError, match=rf"{name}: cannot open: .*truncated or damaged"):
+            BagSource([tmp_path / name], None)
+    good = write_bag(tmp_path / "good", make_scene(2, 5), "mcap")
+    with pytest.raises(BagReadError, match=r"garbage\.bag"):  # one bad path among good ones
+        BagSource([good, tmp_path / "garbage.bag"], None)
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2_sqlite3", "mcap"])

@@ -193,8 +193,13 @@ class BagSource:
                 f"{path}: not a bag; give a ROS 1 .bag file, a ROS 2 bag folder "
                 "(with metadata.yaml) or a .mcap file"
             )
-        reader = highlevel.AnyReader([path], default_typestore=typestore())
+        if path.is_dir() and not (path / "metadata.yaml").is_file():
+            raise BagReadError(
+                f"{path}: not a ROS 2 bag folder (no metadata.yaml); give the bag folder, "
+                "its .mcap / .db3 file, or a ROS 1 .bag file"
+            )
         try:
+            reader = highlevel.AnyReader([path], default_typestore=typestore())
             reader.open()
         except Exception as err:
             raise BagReadError(f"{path}: cannot open: {err} ({_DAMAGED_HINT})") from err

@@ -49,6 +49,11 @@ class OutputBagWriter:
             Must not exist.
         compress: zstd-compress the MCAP chunks (Foxglove and ``ros2 bag`` read both).
 
+    Attributes:
+        path: The target file or folder.
+        bare: True when ``path`` is a bare ``.mcap`` file.
+        counts: Messages written so far, per topic.
+
     Raises:
         BagError: ``path`` exists already.
         MissingExtraError: rosbags is missing (install ``rolling-bonxai[bag]``).
@@ -75,7 +80,6 @@ class OutputBagWriter:
             )
         self._connections: dict[str, tuple[Any, str]] = {}
         self.counts: dict[str, int] = {}
-        """Messages written per topic."""
         self._closed = False
         try:
             self._writer.open()

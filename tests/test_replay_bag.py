@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,9 +44,10 @@ def test_a_bag_replay_equals_direct_api_calls_on_the_same_points(tmp_path: Path,
     # The same clouds, decoded and placed by hand, inserted through the public API.
     tf = TfBuffer()
     api_root = tmp_path / "api"
-    with BagSource([bag], cloud_topic=None) as source, RollingOccupancyMap(
-        _params(api_root), deterministic=True
-    ) as rm:
+    with (
+        BagSource([bag], cloud_topic=None) as source,
+        RollingOccupancyMap(_params(api_root), deterministic=True) as rm,
+    ):
         for item in BagCloudSource(source):
             if isinstance(item, TfItem):
                 tf.ingest_tf_message(item.message, static=item.static)
@@ -112,7 +114,7 @@ def test_cli_replays_a_bag_records_outputs_and_reports_every_count(tmp_path: Pat
     with AnyReader([out_bag]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
         counts = {c.topic: c.msgcount for c in reader.connections}
-        state = next(
+        state: Any = next(
             reader.deserialize(raw, c.msgtype)
             for c, _, raw in reader.messages()
             if c.topic == "/rolling_bonxai/transition_state"
@@ -153,7 +155,9 @@ def test_cli_bag_without_tf_is_refused_before_the_store_is_made(tmp_path: Path) 
 
 
 def test_cli_bad_cloud_stops_unless_skip_bad(tmp_path: Path) -> None:
-    bag = write_bag(tmp_path / "in", make_scene(n_clouds=5, points=100), "ros2_sqlite3", bad_clouds=[2])
+    bag = write_bag(
+        tmp_path / "in", make_scene(n_clouds=5, points=100), "ros2_sqlite3", bad_clouds=[2]
+    )
     stopped = runner.invoke(app, ["replay", str(bag), "--quiet"])
     assert stopped.exit_code == 2
     assert "--skip-bad" in stopped.output

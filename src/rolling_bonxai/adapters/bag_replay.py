@@ -66,9 +66,10 @@ class BagCloudSource:
         return f"{self.total_frames} clouds of {self.bag.cloud_topic} from {names}"
 
     def __iter__(self) -> Iterator[SourceItem]:
-        from rolling_bonxai.adapters.bag import TF_STATIC_TOPIC, TF_TOPIC
+        from rolling_bonxai.adapters.bag import TF_STATIC_TOPIC, TF_TIMEOUT_NS, TF_TOPIC
 
-        messages = self.bag.messages(self.start)
+        # Hold each cloud back behind TF logged up to 0.1 s after it, as the live node waits.
+        messages = self.bag.messages(self.start, tf_wait_ns=TF_TIMEOUT_NS)
         index = self.start
         end = self.start + self.total_frames
         while index < end:

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.errors import MissingExtraError
+from rolling_bonxai.pipeline import outputs
 
 __all__ = [
     "CHUNK_MARKER_NS",
@@ -146,29 +147,26 @@ class OutputTopic:
     qos: QosSpec
 
 
-OUTPUT_TOPICS: dict[str, OutputTopic] = {
-    t.name: t
-    for t in (
-        OutputTopic(
-            "/rolling_bonxai/occupied_voxels",
-            "sensor_msgs/msg/PointCloud2",
-            QosSpec(depth=1, reliable=True, transient_local=True),
-        ),
-        OutputTopic(
-            "/rolling_bonxai/chunk_stats", "rolling_bonxai_msgs/msg/ChunkStats", QosSpec(10)
-        ),
-        OutputTopic(
-            "/rolling_bonxai/quick_occupancy_stats",
-            "rolling_bonxai_msgs/msg/QuickOccupancyStats",
-            QosSpec(10),
-        ),
-        OutputTopic(
-            "/rolling_bonxai/chunk_markers", "visualization_msgs/msg/MarkerArray", QosSpec(1)
-        ),
-        OutputTopic(
-            "/rolling_bonxai/transition_state", "rolling_bonxai_msgs/msg/RollingState", QosSpec(10)
-        ),
+_OUTPUT_MSGTYPES = {
+    outputs.TOPIC_OCCUPIED_VOXELS: "sensor_msgs/msg/PointCloud2",
+    outputs.TOPIC_CHUNK_STATS: "rolling_bonxai_msgs/msg/ChunkStats",
+    outputs.TOPIC_QUICK_STATS: "rolling_bonxai_msgs/msg/QuickOccupancyStats",
+    outputs.TOPIC_CHUNK_MARKERS: "visualization_msgs/msg/MarkerArray",
+    outputs.TOPIC_TRANSITION_STATE: "rolling_bonxai_msgs/msg/RollingState",
+}
+
+
+def _qos_spec(qos: outputs.OutputQos) -> QosSpec:
+    return QosSpec(
+        depth=qos.depth,
+        reliable=qos.reliability is outputs.Reliability.RELIABLE,
+        transient_local=qos.durability is outputs.Durability.TRANSIENT_LOCAL,
     )
+
+
+OUTPUT_TOPICS: dict[str, OutputTopic] = {
+    name: OutputTopic(name, _OUTPUT_MSGTYPES[name], _qos_spec(qos))
+    for name, qos in outputs.TOPIC_QOS.items()
 }
 """The node's output topics (SPEC C10.1), keyed by topic name."""
 

@@ -7,7 +7,6 @@ cleans temporary files) so they never change what they look at.
 from __future__ import annotations
 
 import logging
-import math
 import re
 import zlib
 from collections.abc import Iterator
@@ -16,7 +15,6 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.types import ChunkKey
@@ -173,8 +171,8 @@ def export_ply(
 ) -> tuple[int, int]:
     """Write the occupied voxel centres of a chunk folder as a PLY point cloud.
 
-    Vertices are float32 ``x y z`` in metres at voxel centres ((i + 0.5) · resolution). The
-    file is written to a temporary name and renamed, so a failed export leaves no half file.
+    A thin wrapper of :func:`rolling_bonxai.export.export_store` (which also writes PCD, free
+    voxels, probabilities and boxes): chunk by chunk, verified, atomic.
 
     Args:
         root: The store folder.
@@ -183,50 +181,12 @@ def export_ply(
         threshold_logodds: Cells above it count as occupied.
 
     Returns:
-        (vertices written, chunk files skipped because they could not be read).
+        (vertices written, chunk files skipped because they could not be read or verified).
 
     Raises:
         StorageError: if ``root`` is not a folder or its chunks disagree on the resolution.
     """
-    from rolling_bonxai.grid.bonxai_format import decode_cells
+    from rolling_bonxai.export.pointcloud_files import export_store
 
-    parts: list[NDArray[np.float32]] = []
-    skipped = 0
-    resolution: float | None = None
-    for _, chunk_file in chunk_files(root):
-        try:
-            cells = decode_cells(chunk_file.read_bytes(), source=str(chunk_file))
-        except (OSError, ChunkFormatError) as err:
-            log.warning("skipping %s: %s", chunk_file, err)
-            skipped += 1
-            continue
-        if resolution is None:
-            resolution = cells.resolution
-        elif not math.isclose(cells.resolution, resolution, rel_tol=1e-9):
-            raise StorageError(
-                f"{chunk_file} has resolution {cells.resolution} m but other chunks have "
-                f"{resolution} m: export one map at a time"
-            )
-        occ = cells.voxels[cells.logodds > threshold_logodds]
-        parts.append(((occ.astype(np.float64) + 0.5) * cells.resolution).astype(np.float32))
-    vertices = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
-    fmt = "binary_little_endian" if binary else "ascii"
-    header = (
-        f"ply\nformat {fmt} 1.0\ncomment rolling-bonxai occupied voxel centres, metres"
-        f"{'' if resolution is None else f', resolution {resolution:g} m'}\n"
-        f"element vertex {vertices.shape[0]}\n"
-        "property float x\nproperty float y\nproperty float z\nend_header\n"
-    )
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        with tmp.open("wb") as f:
-            f.write(header.encode("ascii"))
-            if binary:
-                f.write(vertices.astype("<f4").tobytes())
-            else:
-                np.savetxt(f, vertices, fmt="%.6g")
-        tmp.replace(out)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
-        raise StorageError(f"cannot write {out}: {err.strerror or err}") from err
-    return int(vertices.shape[0]), skipped
+    report = export_store(root, out, fmt="ply", binary=binary, threshold_logodds=threshold_logodds)
+    return report.points, len(report.bad_chunks)

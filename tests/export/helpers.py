@@ -23,13 +23,11 @@ from tests.conftest import ring_scan
 Key = tuple[int, int, int]
 
 
-def random_cells(
-    n: int, span: int, seed: int = 0
-) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+def random_cells(n: int, span: int, seed: int = 0) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     """``n`` unique voxels in [-span, span)^3 with log-odds in ±3.4e6 (some exactly 0)."""
     rng = np.random.default_rng(seed)
-    vox = np.unique(rng.integers(-span, span, (n, 3)).astype(np.int32), axis=0)
-    lo = rng.integers(-3_400_000, 3_400_000, vox.shape[0]).astype(np.int32)
+    vox: NDArray[np.int32] = np.unique(rng.integers(-span, span, (n, 3)).astype(np.int32), axis=0)
+    lo = np.asarray(rng.integers(-3_400_000, 3_400_000, (vox.shape[0],)), dtype=np.int32)
     lo[::17] = 0  # cells at the threshold: unknown, never exported
     return vox, lo
 
@@ -163,6 +161,6 @@ def read_pcd(path: Path) -> tuple[dict[str, list[str]], NDArray[Any]]:
     return fields, out
 
 
-def sorted_rows(a: NDArray[np.float64]) -> NDArray[np.float64]:
+def sorted_rows(a: NDArray[Any]) -> NDArray[Any]:
     """Rows of a 2-D array in lexicographic order."""
     return a[np.lexsort(a.T[::-1])]

@@ -120,11 +120,14 @@ def test_random_cpp_style_folder(tmp_path: Path) -> None:
     """Cells placed by the C++ corner rule, boundary voxels duplicated into the neighbour."""
     rng = np.random.default_rng(11)
     vox = np.unique(rng.integers(-25, 25, (4000, 3)), axis=0)
-    lo = rng.integers(-2_000_000, 3_000_000, vox.shape[0])
+    lo = np.asarray(rng.integers(-2_000_000, 3_000_000, (vox.shape[0],)))
     files: dict[tuple[int, int, int], list[tuple[tuple[int, int, int], int]]] = {}
     truth: dict[tuple[int, int, int], int] = {}
     n_dups = 0
-    for v, value in zip(vox.tolist(), lo.tolist(), strict=True):
+    vox_list: list[list[int]] = vox.tolist()
+    lo_list: list[int] = lo.tolist()
+    for v, lo_value in zip(vox_list, lo_list, strict=True):
+        value = int(lo_value)
         key = (_cpp_chunk_of_corner(v[0]), _cpp_chunk_of_corner(v[1]), _cpp_chunk_of_corner(v[2]))
         files.setdefault(key, []).append(((v[0], v[1], v[2]), value))
         best = value
@@ -149,9 +152,9 @@ def test_random_cpp_style_folder(tmp_path: Path) -> None:
     assert report.duplicate_voxels == n_dups > 0
     got = _read_store(dst)
     for key, cells in got.items():
-        for v in cells:
-            assert tuple(int(c) for c in cs.chunk_from_voxel(v)) == key
-    flat = {v: value for cells in got.values() for v, value in cells.items()}
+        for voxel in cells:
+            assert tuple(int(c) for c in cs.chunk_from_voxel(voxel)) == key
+    flat = {voxel: value for cells in got.values() for voxel, value in cells.items()}
     assert flat == truth
     assert len(got) == len(np.unique(owners, axis=0))
 

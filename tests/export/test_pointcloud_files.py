@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from rolling_bonxai.errors import StorageError
-from rolling_bonxai.export import export_store
-from rolling_bonxai.export import pointcloud_files
+from rolling_bonxai.export import export_store, pointcloud_files
+from rolling_bonxai.export._store_reader import read_verified
 from rolling_bonxai.folder_tools import export_ply
 from rolling_bonxai.grid.bonxai_format import DecodedCells, encode_cells
 from rolling_bonxai.grid.logodds import probability
@@ -46,7 +46,9 @@ def store(tmp_path: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     return root, vox, lo
 
 
-def test_ply_occupied_round_trip(tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]) -> None:
+def test_ply_occupied_round_trip(
+    tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]
+) -> None:
     root, vox, lo = store
     before = snapshot(root)
     report = export_store(root, tmp_path / "map.ply")
@@ -62,7 +64,9 @@ def test_ply_occupied_round_trip(tmp_path: Path, store: tuple[Path, np.ndarray, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map.ply", "store"], "no temp left"
 
 
-def test_pcd_free_and_probability(tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]) -> None:
+def test_pcd_free_and_probability(
+    tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]
+) -> None:
     root, vox, lo = store
     out = tmp_path / "map.pcd"
     report = export_store(root, out, fmt="pcd", include_free=True, with_probability=True)
@@ -169,7 +173,7 @@ def test_at_most_one_chunk_decoded_at_a_time(
     chunks = write_store(root, vox, lo, resolution=RES, chunk_size=CHUNK)
     assert len(chunks) >= 40
     live = {"now": 0, "peak": 0, "calls": 0}
-    real = pointcloud_files.read_verified
+    real = read_verified
 
     def counted(key: tuple[int, int, int], path: Path) -> DecodedCells:
         cells = real(key, path)

@@ -130,7 +130,7 @@ def test_store_round_trip_and_import_to_store(tmp_path: Path) -> None:
 def test_truncated_upstream_file(tmp_path: Path) -> None:
     data = _golden()
     for cut in (10, 70, len(data) - 1):
-        with pytest.raises(ChunkFormatError, match="truncated|no header|root count"):
+        with pytest.raises(ChunkFormatError, match=r"truncated|no header|root count"):
             decode_upstream(data[:cut])
     with pytest.raises(StorageError, match="cannot read"):
         import_upstream(tmp_path / "missing.bonxai")

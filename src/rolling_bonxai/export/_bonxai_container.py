@@ -72,50 +72,59 @@ def pack_grid(
     if raw.ndim != 2 or raw.shape[0] != k:
         raise ValueError(f"cells must have shape ({k}, S), got {raw.shape}")
     cell_bytes = raw.shape[1]
+    if cell_bytes % 4:
+        raise ValueError(f"cells must be a whole number of 4-byte words, got {cell_bytes} bytes")
     if k == 0:
         return header + b"\x00\x00\x00\x00"
-    v = vox.astype(np.int64)
-    root = v >> _ROOT_BITS
-    ii = (v >> _LEAF_BITS) & ((1 << _INNER_BITS) - 1)
-    inner = ii[:, 0] | (ii[:, 1] << _INNER_BITS) | (ii[:, 2] << (2 * _INNER_BITS))
-    ll = v & ((1 << _LEAF_BITS) - 1)
-    leaf = ll[:, 0] | (ll[:, 1] << _LEAF_BITS) | (ll[:, 2] << (2 * _LEAF_BITS))
+    # int32 arithmetic keeps the temporaries small (the map is held whole here).
+    root = vox >> _ROOT_BITS
+    inner = np.zeros(k, dtype=np.int32)
+    leaf = np.zeros(k, dtype=np.int32)
+    for axis in range(3):
+        inner |= ((vox[:, axis] >> _LEAF_BITS) & ((1 << _INNER_BITS) - 1)) << (axis * _INNER_BITS)
+        leaf |= (vox[:, axis] & ((1 << _LEAF_BITS) - 1)) << (axis * _LEAF_BITS)
     order = np.lexsort((leaf, inner, root[:, 2], root[:, 1], root[:, 0]))
-    root, inner, leaf, raw = root[order], inner[order], leaf[order], raw[order]
+    root, inner, leaf = root[order], inner[order], leaf[order]
+    words = raw.view("<u4")[order]  # (K, cell_bytes / 4)
+    del order
 
     new_root = np.ones(k, dtype=bool)
     new_root[1:] = np.any(root[1:] != root[:-1], axis=1)
     new_leaf = new_root.copy()
     new_leaf[1:] |= inner[1:] != inner[:-1]
-    same = ~new_leaf
-    same[0] = False
-    if np.any(same[1:] & (leaf[1:] == leaf[:-1])):
-        first = int(np.flatnonzero(same[1:] & (leaf[1:] == leaf[:-1]))[0]) + 1
-        raise ValueError(f"duplicate voxel {tuple(int(c) for c in vox[order][first])} in voxels")
-    root_id = np.cumsum(new_root) - 1  # per cell
-    leaf_id = np.cumsum(new_leaf) - 1  # per cell
-    n_roots, n_leaves = int(root_id[-1]) + 1, int(leaf_id[-1]) + 1
+    repeated = ~new_leaf[1:] & (leaf[1:] == leaf[:-1])
+    if repeated.any():
+        first = int(np.flatnonzero(repeated)[0]) + 1
+        r, i, lf = root[first], int(inner[first]), int(leaf[first])
+        voxel = tuple(
+            int(r[a]) * 32 + ((i >> (2 * a)) & 3) * 8 + ((lf >> (3 * a)) & 7) for a in range(3)
+        )
+        raise ValueError(f"duplicate voxel {voxel} in voxels")
+    root_starts = np.flatnonzero(new_root)
     leaf_first = np.flatnonzero(new_leaf)
-    leaf_root = root_id[leaf_first]
-    leaf_count = np.bincount(leaf_id, minlength=n_leaves)
-    rank_in_leaf = np.arange(k) - leaf_first[leaf_id]
+    n_roots, n_leaves = root_starts.shape[0], leaf_first.shape[0]
+    leaf_id = np.cumsum(new_leaf, dtype=np.int64) - 1  # per cell
+    leaf_root = np.cumsum(new_root, dtype=np.int64)[leaf_first] - 1  # per leaf
+    leaf_count = np.diff(np.r_[leaf_first, k])
 
-    # Element sizes in file order: each root header followed by its leaves.
-    leaf_elem = leaf_root + np.arange(n_leaves) + 1
-    first_leaf_of_root = np.searchsorted(leaf_root, np.arange(n_roots))
-    root_elem = np.arange(n_roots) + first_leaf_of_root
+    # Everything is a whole number of 4-byte words: the root count (1), a root head (5), a
+    # leaf head (16) and each cell (w); so the body is built as little-endian uint32 words.
+    w = cell_bytes // 4
+    root_head, leaf_head = _ROOT_HEAD // 4, _LEAF_HEAD // 4
+    leaf_elem = leaf_root + np.arange(n_leaves) + 1  # file order: root head, its leaves
+    root_elem = np.arange(n_roots) + np.searchsorted(leaf_root, np.arange(n_roots))
     sizes = np.zeros(n_roots + n_leaves, dtype=np.int64)
-    sizes[root_elem] = _ROOT_HEAD
-    sizes[leaf_elem] = _LEAF_HEAD + cell_bytes * leaf_count
-    offsets = 4 + np.concatenate(([0], np.cumsum(sizes)[:-1]))
-    body = np.zeros(4 + int(sizes.sum()), dtype=np.uint8)
-    body[:4] = np.frombuffer(np.uint32(n_roots).astype("<u4").tobytes(), dtype=np.uint8)
+    sizes[root_elem] = root_head
+    sizes[leaf_elem] = leaf_head + w * leaf_count
+    offsets = 1 + np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    body = np.zeros(1 + int(sizes.sum()), dtype="<u4")
+    body[0] = n_roots
 
     root_rec = np.zeros(n_roots, dtype=np.dtype([("key", "<i4", 3), ("mask", "<u8")]))
-    root_rec["key"] = (root[np.flatnonzero(new_root)] << _ROOT_BITS).astype(np.int32)
+    root_rec["key"] = root[root_starts] << _ROOT_BITS
     inner_bits = np.left_shift(np.uint64(1), inner[leaf_first].astype(np.uint64))
     np.bitwise_or.at(root_rec["mask"], leaf_root, inner_bits)
-    _scatter(body, offsets[root_elem], root_rec.view(np.uint8).reshape(n_roots, _ROOT_HEAD))
+    _scatter(body, offsets[root_elem], root_rec.view("<u4").reshape(n_roots, root_head))
 
     leaf_masks = np.zeros((n_leaves, 8), dtype="<u8")
     np.bitwise_or.at(
@@ -123,14 +132,17 @@ def pack_grid(
         (leaf_id, leaf >> 6),
         np.left_shift(np.uint64(1), (leaf & 63).astype(np.uint64)),
     )
-    _scatter(body, offsets[leaf_elem], leaf_masks.view(np.uint8).reshape(n_leaves, _LEAF_HEAD))
-    cell_offsets = offsets[leaf_elem][leaf_id] + _LEAF_HEAD + cell_bytes * rank_in_leaf
-    _scatter(body, cell_offsets, raw)
+    _scatter(body, offsets[leaf_elem], leaf_masks.view("<u4").reshape(n_leaves, leaf_head))
+    del root, inner, leaf
+    cell_start = offsets[leaf_elem][leaf_id] + leaf_head
+    cell_start += w * (np.arange(k) - leaf_first[leaf_id])
+    for j in range(w):
+        body[cell_start + j] = words[:, j]
     return header + body.tobytes()
 
 
-def _scatter(body: NDArray[np.uint8], starts: NDArray[np.int64], rows: NDArray[np.uint8]) -> None:
-    """``body[starts[i] : starts[i] + w] = rows[i]`` for every row (w = row width)."""
+def _scatter(body: NDArray[np.uint32], starts: NDArray[np.int64], rows: NDArray[np.uint32]) -> None:
+    """``body[starts[i] : starts[i] + width] = rows[i]`` for every row."""
     width = rows.shape[1]
     body[starts[:, None] + np.arange(width)] = rows
 

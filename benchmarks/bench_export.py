@@ -23,12 +23,13 @@ import tempfile
 import time
 import tracemalloc
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _common import machine_info
 
-from benchmarks._common import machine_info
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.export import StoreView, export_store, export_upstream, import_cpp_folder
 from rolling_bonxai.grid.bonxai_format import encode_cells
@@ -83,15 +84,17 @@ def main() -> None:
         tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
         try:
             cells = _build(tmp / "store", side, args.fill, seed=side)
+            store = tmp / "store"
             t_ply, peak_ply, report = _traced(
-                lambda: export_store(
-                    tmp / "store",
+                partial(
+                    export_store,
+                    store,
                     tmp / "map.ply",
                     include_free=True,
                     with_probability=True,
                 )
             )
-            t_up, peak_up, _ = _traced(lambda: export_upstream(tmp / "store", tmp / "m.bonxai"))
+            t_up, peak_up, _ = _traced(partial(export_upstream, store, tmp / "m.bonxai"))
             start = time.perf_counter()
             import_cpp_folder(tmp / "store", tmp / "imported", resolution=RES, chunk_size=CHUNK)
             t_imp = time.perf_counter() - start

@@ -23,6 +23,7 @@ from tests.export.helpers import (
     snapshot,
     sorted_rows,
     write_cpp_folder,
+    write_manifest,
     write_store,
 )
 
@@ -103,24 +104,38 @@ def _export(root: Path, out: Path, fmt: str) -> Path:
     return out
 
 
-@pytest.mark.parametrize("manifest", [False, True])
-def test_bbox_filter(tmp_path: Path, manifest: bool) -> None:
+@pytest.mark.parametrize("chunk_size_from", ["nowhere", "manifest", "argument"])
+def test_bbox_filter(tmp_path: Path, chunk_size_from: str) -> None:
     vox, lo = random_cells(4000, 40, seed=2)
     root = tmp_path / "store"
+    manifest = chunk_size_from == "manifest"
     chunks = write_store(root, vox, lo, resolution=RES, chunk_size=CHUNK, manifest=manifest)
     box = (-0.75, -1.0, -0.5, 0.85, 0.3, 2.0)
-    report = export_store(root, tmp_path / "box.ply", bbox_m=box)
+    size = CHUNK if chunk_size_from == "argument" else None
+    report = export_store(root, tmp_path / "box.ply", bbox_m=box, chunk_size=size)
     _, rows = read_ply(tmp_path / "box.ply")
     centres = (vox.astype(np.float64) + 0.5) * RES
     inside = np.all((centres >= box[:3]) & (centres <= box[3:]), axis=1)
     expected = _centres(vox[inside & (lo > 0)])
     assert rows.shape[0] == report.points == expected.shape[0] > 0
     np.testing.assert_array_equal(sorted_rows(_xyz(rows)), sorted_rows(expected))
-    if manifest:  # the chunk size is known: chunks outside the box are not even read
+    if chunk_size_from != "nowhere":  # chunks outside the box are not even read
         assert report.chunks_outside_bbox > 0
         assert report.chunks_read + report.chunks_outside_bbox == len(chunks)
     else:
         assert report.chunks_outside_bbox == 0 and report.chunks_read == len(chunks)
+
+
+def test_foreign_cells_dropped_when_chunk_size_known(tmp_path: Path) -> None:
+    root = tmp_path / "cpp"
+    # voxel 5 belongs to chunk 1 (chunk 1.0 m, 10 voxels); this file is chunk 0
+    write_cpp_folder(root, {(0, 0, 0): [((4, 0, 0), 847325), ((5, 0, 0), 847325)]}, RES)
+    assert export_store(root, tmp_path / "a.ply").points == 2
+    report = export_store(root, tmp_path / "b.ply", chunk_size=1.0)
+    assert (report.points, report.foreign_cells) == (1, 1)
+    write_manifest(root, 0.2, 1.0)  # a manifest that disagrees with the chunk headers
+    with pytest.raises(StorageError, match=r"resolution 0\.1 m but other chunks have 0\.2 m"):
+        export_store(root, tmp_path / "c.ply")
 
 
 def test_bad_bbox_and_format(tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai._atomic import fsync_directory
+from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.export._store_reader import (
     BadChunk,
@@ -57,7 +58,7 @@ class ExportReport:
         free: Free voxels written (log-odds below the threshold; 0 unless asked for).
         chunks_read: Chunk files read and exported.
         chunks_outside_bbox: Chunk files not read because they lie outside the box (only
-            when the store's chunk size is known from its manifest).
+            when the store's chunk size is known: argument or manifest).
         foreign_cells: Cells dropped because they lie outside the chunk whose file holds
             them (as the map drops them on load; only when the chunk size is known).
         bad_chunks: Chunk files not exported (unreadable, checksum mismatch, undecodable).
@@ -212,6 +213,24 @@ class _Selection:
         return rows, n_occ, int(idx.shape[0]) - n_occ
 
 
+def _coordinate_system(root: Path, chunk_size: float | None) -> ChunkCoordinateSystem | None:
+    """The store's A6 coordinate system when its chunk size is known (argument or manifest)."""
+    m_res, m_size = read_manifest(root)
+    size = chunk_size if chunk_size is not None else m_size
+    if size is None:
+        return None
+    res = m_res
+    if res is None:
+        first = next(iter(iter_chunk_files(root)), None)
+        if first is None:
+            return None
+        try:
+            res = read_verified(*first).resolution
+        except ChunkFormatError:
+            return None  # reported when the export reaches it
+    return ChunkCoordinateSystem(res, size)
+
+
 def export_store(
     root: Path | str,
     out_path: Path | str,
@@ -222,6 +241,7 @@ def export_store(
     bbox_m: tuple[float, float, float, float, float, float] | None = None,
     threshold_logodds: int = 0,
     binary: bool = True,
+    chunk_size: float | None = None,
 ) -> ExportReport:
     """Write the voxels of a chunk store as one PLY or PCD point cloud, chunk by chunk.
 
@@ -239,6 +259,9 @@ def export_store(
             lies in this closed box; ``None`` for all.
         threshold_logodds: Occupied above it, free below it (0 = probability 0.5).
         binary: Binary (default) or ASCII body (``ascii`` PLY, ``DATA ascii`` PCD).
+        chunk_size: Chunk edge in metres of the store, if the manifest does not give it;
+            when known, chunks outside ``bbox_m`` are not read and cells outside their
+            chunk are dropped (as the map drops them on load).
 
     Returns:
         The counts, including every bad chunk.
@@ -256,12 +279,7 @@ def export_store(
     root, out = Path(root), Path(out_path)
     if not root.is_dir():
         raise StorageError(f"{root} is not a folder: pass a chunk store folder")
-    m_res, m_size = read_manifest(root)
-    cs = None
-    if m_res is not None and m_size is not None:
-        from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
-
-        cs = ChunkCoordinateSystem(m_res, m_size)
+    cs = _coordinate_system(root, chunk_size)
     selection = _Selection(
         point_dtype(with_probability=with_probability, with_state=include_free),
         int(threshold_logodds),
@@ -273,7 +291,7 @@ def export_store(
     final_tmp = out.with_name(f".{out.name}.{token}.tmp")
     counts = {"occupied": 0, "free": 0, "read": 0, "outside": 0, "foreign": 0}
     bad: list[BadChunk] = []
-    resolution: float | None = None
+    resolution: float | None = None if cs is None else cs.resolution
     try:
         with body_path.open("wb") as body:
             for key, chunk_file in iter_chunk_files(root):
@@ -320,7 +338,7 @@ def export_store(
             final.flush()
             os.fsync(final.fileno())
         final_tmp.replace(out)
-        fsync_directory(out.parent if str(out.parent) else Path())
+        fsync_directory(out.parent)
     except OSError as err:
         raise StorageError(f"cannot write {out}: {err.strerror or err}") from err
     finally:

@@ -6,6 +6,8 @@ under test, so a round trip proves what another tool would read.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +16,7 @@ from numpy.typing import NDArray
 
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
-from rolling_bonxai.grid.bonxai_format import encode_cells
+from rolling_bonxai.grid.bonxai_format import DecodedCells, decode_cells, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.storage.timestamp_file import format_timestamp
@@ -52,17 +54,50 @@ def write_store(
 ) -> dict[Key, tuple[NDArray[np.int32], NDArray[np.int32]]]:
     """Split cells into their A6 chunks and write them with FileChunkStore (our store)."""
     cs = ChunkCoordinateSystem(resolution, chunk_size)
-    store = FileChunkStore(root)
     keys = cs.chunk_from_voxel(voxels)
     out: dict[Key, tuple[NDArray[np.int32], NDArray[np.int32]]] = {}
-    for k in np.unique(keys, axis=0):
-        sel = np.all(keys == k, axis=1)
-        key = (int(k[0]), int(k[1]), int(k[2]))
-        store.write(key, encode_cells(voxels[sel], logodds[sel], resolution), now_ns=1_000)
-        out[key] = (voxels[sel], logodds[sel])
+    with open_store(root) as store:
+        for k in np.unique(keys, axis=0):
+            sel = np.all(keys == k, axis=1)
+            key = (int(k[0]), int(k[1]), int(k[2]))
+            store.write(key, encode_cells(voxels[sel], logodds[sel], resolution), now_ns=1_000)
+            out[key] = (voxels[sel], logodds[sel])
     if manifest:
         write_manifest(root, resolution, chunk_size)
     return out
+
+
+@contextmanager
+def open_store(root: Path) -> Iterator[FileChunkStore]:
+    """A writable FileChunkStore, closed afterwards when the store has ``close`` (its lock)."""
+    store = FileChunkStore(root)
+    try:
+        yield store
+    finally:
+        close = getattr(store, "close", None)
+        if callable(close):
+            close()
+
+
+def chunk_dirs(root: Path) -> list[Key]:
+    """Keys of the chunk folders under ``root`` (``<x>_<y>_<z>/<x>_<y>_<z>.chunk``), sorted."""
+    keys = []
+    for child in root.iterdir():
+        parts = child.name.split("_")
+        if child.is_dir() and len(parts) == 3 and (child / f"{child.name}.chunk").is_file():
+            keys.append((int(parts[0]), int(parts[1]), int(parts[2])))
+    return sorted(keys)
+
+
+def chunk_path(root: Path, key: Key) -> Path:
+    """``<root>/<x>_<y>_<z>/<x>_<y>_<z>.chunk``."""
+    name = f"{key[0]}_{key[1]}_{key[2]}"
+    return root / name / f"{name}.chunk"
+
+
+def read_chunks(root: Path) -> dict[Key, DecodedCells]:
+    """Every chunk file of a folder, decoded (without the code under test)."""
+    return {key: decode_cells(chunk_path(root, key).read_bytes()) for key in chunk_dirs(root)}
 
 
 def write_manifest(root: Path, resolution: float, chunk_size: float) -> None:

@@ -11,10 +11,8 @@ import pytest
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.errors import StorageError
 from rolling_bonxai.export import StoreView, import_cpp_folder
-from rolling_bonxai.grid.bonxai_format import decode_cells
-from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.storage.timestamp_file import read_timestamp_file
-from tests.export.helpers import snapshot, write_cpp_folder
+from tests.export.helpers import read_chunks, snapshot, write_cpp_folder
 
 RES = 0.1
 CHUNK = 1.0  # 10 voxels: chunk 0 owns voxels [-5, 5), chunk 1 [5, 15), chunk -1 [-15, -5)
@@ -59,15 +57,13 @@ EXPECTED = {
 
 
 def _read_store(root: Path) -> dict[tuple[int, int, int], dict[tuple[int, int, int], int]]:
-    store = FileChunkStore(root)
-    out = {}
-    for key in sorted(store.keys()):
-        cells = decode_cells(store.read(key, 1))
+    out: dict[tuple[int, int, int], dict[tuple[int, int, int], int]] = {}
+    for key, cells in read_chunks(root).items():
         out[key] = {
-            tuple(int(c) for c in v): int(lo)
+            (int(v[0]), int(v[1]), int(v[2])): int(lo)
             for v, lo in zip(cells.voxels, cells.logodds, strict=True)
         }
-    return out  # type: ignore[return-value]
+    return out
 
 
 def test_exact_counts_and_placement(tmp_path: Path) -> None:

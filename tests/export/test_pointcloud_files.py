@@ -15,8 +15,10 @@ from rolling_bonxai.export._store_reader import read_verified
 from rolling_bonxai.folder_tools import export_ply
 from rolling_bonxai.grid.bonxai_format import DecodedCells, encode_cells
 from rolling_bonxai.grid.logodds import probability
-from rolling_bonxai.storage.filesystem import FileChunkStore
 from tests.export.helpers import (
+    chunk_dirs,
+    chunk_path,
+    open_store,
     random_cells,
     read_pcd,
     read_ply,
@@ -151,16 +153,15 @@ def test_corrupt_chunks_reported_not_exported(
     tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]
 ) -> None:
     root, vox, lo = store
-    keys = sorted(FileChunkStore(root).keys())
+    keys = chunk_dirs(root)
     flipped, truncated = keys[0], keys[1]
-    name = FileChunkStore.key_name
-    f1 = root / name(flipped) / f"{name(flipped)}.chunk"
+    f1 = chunk_path(root, flipped)
     data = bytearray(f1.read_bytes())
     data[-3] ^= 0x55  # a cell value changes: only the checksum can tell
     f1.write_bytes(bytes(data))
-    f2 = root / name(truncated) / f"{name(truncated)}.chunk"
+    f2 = chunk_path(root, truncated)
     f2.write_bytes(f2.read_bytes()[:-5])
-    (root / name(truncated) / f"{name(truncated)}.timestamp").unlink()  # C++ style: no stamp
+    f2.with_suffix(".timestamp").unlink()  # C++ style: no stamp
     before = snapshot(root)
 
     report = export_store(root, tmp_path / "map.ply")
@@ -214,7 +215,8 @@ def test_failed_export_leaves_old_output(
     out.write_bytes(b"previous export")
     # a chunk at another resolution makes the export fail half-way
     other = np.array([[900, 0, 0]], dtype=np.int32)
-    FileChunkStore(root).write((99, 0, 0), encode_cells(other, np.array([5], np.int32), 0.2), 1)
+    with open_store(root) as writer:
+        writer.write((99, 0, 0), encode_cells(other, np.array([5], np.int32), 0.2), 1)
     with pytest.raises(StorageError, match="export one map at a time"):
         export_store(root, out)
     assert out.read_bytes() == b"previous export"

@@ -19,8 +19,13 @@ from rolling_bonxai.export import (
 from rolling_bonxai.export.upstream_bonxai import decode_upstream, encode_upstream
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
-from rolling_bonxai.storage.filesystem import FileChunkStore
-from tests.export.helpers import mapped_room, random_cells, sorted_rows, write_store
+from tests.export.helpers import (
+    mapped_room,
+    random_cells,
+    read_chunks,
+    sorted_rows,
+    write_store,
+)
 
 
 def _word(update_id: int, probability_log: int) -> bytes:
@@ -114,11 +119,10 @@ def test_store_round_trip_and_import_to_store(tmp_path: Path) -> None:
     imported = import_upstream_to_store(up, dst, chunk_size=1.0, now_ns=7)
     assert imported.cells == vox.shape[0]
     cs = ChunkCoordinateSystem(0.05, 1.0)
-    store = FileChunkStore(dst)
-    assert imported.chunks_written == len(store.keys())
+    chunks = read_chunks(dst)
+    assert imported.chunks_written == len(chunks)
     parts = []
-    for key in sorted(store.keys()):
-        cells = decode_cells(store.read(key, 8))
+    for key, cells in chunks.items():
         lo_b, hi_b = cs.chunk_voxel_bounds(key)
         assert np.all((cells.voxels >= lo_b) & (cells.voxels < hi_b)), "cells in their A6 chunk"
         parts.append(np.column_stack([cells.voxels, cells.logodds]))

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from rolling_bonxai.adapters.pcd import read_pcd_fields
 from rolling_bonxai.errors import StorageError
 from rolling_bonxai.export import export_store, pointcloud_files
 from rolling_bonxai.export._store_reader import read_verified
@@ -90,6 +91,10 @@ def test_pcd_free_and_probability(
     np.testing.assert_array_equal(rows["state"][o_got], (exp_lo[o_exp] > 0).astype(np.uint8))
     want_p = np.array([probability(int(v)) for v in exp_lo[o_exp]], dtype=np.float32)
     np.testing.assert_allclose(rows["probability"][o_got], want_p, atol=2e-6)
+    # the package's own PCD reader (used by replay) reads the file too
+    fields_read = read_pcd_fields(out)
+    assert set(fields_read) == {"x", "y", "z", "probability", "state"}
+    np.testing.assert_array_equal(fields_read["state"], rows["state"])
 
 
 def test_ascii_ply_and_pcd(tmp_path: Path, store: tuple[Path, np.ndarray, np.ndarray]) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,26 @@ def test_cache_never_exceeds_its_bound(tmp_path: Path, room: OccupancyMap) -> No
     assert view.cache_info().hits == hits + 2
     with pytest.raises(ValueError, match="cache_chunks"):
         StoreView(tmp_path, cache_chunks=0)
+
+
+def test_queries_from_several_threads(tmp_path: Path, room: OccupancyMap) -> None:
+    _store_of(room, tmp_path)
+    view = StoreView(tmp_path, cache_chunks=3)
+    probes = [_probe_points(seed) for seed in range(8)]
+    results: dict[int, np.ndarray] = {}
+
+    def worker(i: int) -> None:
+        for _ in range(3):
+            results[i] = view.is_occupied(probes[i])
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, pts in enumerate(probes):
+        np.testing.assert_array_equal(results[i], room.is_occupied(pts))
+    assert view.cache_info().peak <= 3
 
 
 def test_read_only_and_corrupt_chunk_reported(tmp_path: Path, room: OccupancyMap) -> None:

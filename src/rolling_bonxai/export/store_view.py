@@ -15,6 +15,7 @@ The view reads a snapshot: chunks written after it cached them are not re-read (
 from __future__ import annotations
 
 import logging
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +132,7 @@ class StoreView:
         self._threshold = int(threshold_logodds)
         self._strict = strict
         self._cache: OrderedDict[ChunkKey, _ChunkTable] = OrderedDict()
+        self._mutex = threading.RLock()  # queries from several threads share the cache
         self._bad: dict[ChunkKey, BadChunk] = {}
         self._hits = self._misses = self._peak = 0
         self._foreign = 0
@@ -187,11 +189,14 @@ class StoreView:
 
     def refresh(self) -> None:
         """Re-list the chunk files (new chunks become visible; the cache is kept)."""
-        self._files = dict(iter_chunk_files(self._root))
+        files = dict(iter_chunk_files(self._root))
+        with self._mutex:
+            self._files = files
 
     def clear_cache(self) -> None:
         """Forget every decoded chunk (re-read them on the next query)."""
-        self._cache.clear()
+        with self._mutex:
+            self._cache.clear()
 
     # ------------------------------------------------------------------ chunk access
 
@@ -254,6 +259,10 @@ class StoreView:
         return self._lookup(voxels)[0]
 
     def _lookup(self, voxels: ArrayLike) -> tuple[LogoddsArray, BoolArray]:
+        with self._mutex:
+            return self._lookup_locked(voxels)
+
+    def _lookup_locked(self, voxels: ArrayLike) -> tuple[LogoddsArray, BoolArray]:
         vox = np.asarray(voxels)
         if vox.dtype.kind not in "iu":
             raise ValueError(f"voxel indices must be integers, got dtype {vox.dtype}")
@@ -314,17 +323,18 @@ class StoreView:
         box = check_bbox(bbox_m)
         res = self._cs.resolution
         parts: list[Voxels] = []
-        for key in self.chunk_keys():
-            if box is not None and not bbox_overlaps_chunk(self._cs, key, box):
-                continue
-            table = self._table(key)
-            if table is None:
-                continue
-            vox = table.voxels[table.logodds > self._threshold]
-            if box is not None:
-                centres = (vox.astype(np.float64) + 0.5) * res
-                vox = vox[np.all((centres >= box[0]) & (centres <= box[1]), axis=1)]
-            parts.append(vox)
+        with self._mutex:
+            for key in self.chunk_keys():
+                if box is not None and not bbox_overlaps_chunk(self._cs, key, box):
+                    continue
+                table = self._table(key)
+                if table is None:
+                    continue
+                vox = table.voxels[table.logodds > self._threshold]
+                if box is not None:
+                    centres = (vox.astype(np.float64) + 0.5) * res
+                    vox = vox[np.all((centres >= box[0]) & (centres <= box[1]), axis=1)]
+                parts.append(vox)
         if not parts:
             return np.zeros((0, 3), dtype=np.int32)
         out: Voxels = np.concatenate(parts).astype(np.int32, copy=False)

@@ -196,7 +196,7 @@ class _Selection:
     ) -> tuple[NDArray[Any], int, int]:
         """Records of the selected cells, and how many are occupied and free."""
         occupied = logodds > self.threshold
-        keep = occupied | (logodds < self.threshold) if self.include_free else occupied
+        keep = occupied | (logodds < self.threshold) if self.include_free else occupied.copy()
         centres = (voxels.astype(np.float64) + 0.5) * resolution
         if self.box is not None:
             keep &= np.all((centres >= self.box[0]) & (centres <= self.box[1]), axis=1)

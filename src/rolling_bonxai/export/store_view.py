@@ -2,7 +2,7 @@
 
 :class:`StoreView` answers the map's queries for any place in a saved store: it finds the
 chunk that owns each voxel (A6), decodes that chunk on first use and keeps the most recently
-used ``cache_chunks`` of them. It never writes: no ``.timestamp`` is touched, no lock is
+used ``cache_chunks`` of them. It never writes: no ``.timestamp`` is touched, no store lock is
 taken, nothing is quarantined. A corrupt chunk (checksum mismatch, undecodable) is listed in
 :attr:`StoreView.bad_chunks` and reads as unknown, or raises with ``strict=True``; its file
 stays untouched.

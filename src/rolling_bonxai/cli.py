@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -596,31 +597,166 @@ def inspect(
         raise typer.Exit(EXIT_FAILED)
 
 
+class ExportFormat(StrEnum):
+    """What ``export`` writes."""
+
+    ply = "ply"
+    pcd = "pcd"
+    bonxai = "bonxai"
+
+
 @app.command()
 def export(
     folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
-    out: Annotated[Path, typer.Option(help="PLY file to write.")] = Path("map.ply"),
+    out: Annotated[Path, typer.Option(help="File to write.")] = Path("map.ply"),
+    fmt: Annotated[
+        ExportFormat,
+        typer.Option(
+            "--format",
+            help="ply or pcd: voxel centres as a point cloud; bonxai: one upstream Bonxai "
+            "ProbabilisticMap grid file (what upstream C++ Bonxai reads).",
+        ),
+    ] = ExportFormat.ply,
     binary: Annotated[
-        bool, typer.Option("--binary/--ascii", help="binary_little_endian or ascii PLY.")
+        bool, typer.Option("--binary/--ascii", help="Binary (little-endian) or ASCII PLY/PCD.")
     ] = True,
+    free: Annotated[
+        bool,
+        typer.Option("--free", help="Also write free voxels (field state: 1 occupied, 0 free)."),
+    ] = False,
+    probability: Annotated[
+        bool, typer.Option("--probability", help="Add a float32 occupancy probability field.")
+    ] = False,
+    bbox: Annotated[
+        str | None,
+        typer.Option(help="Only voxels whose centre lies in this box, metres: x0,y0,z0,x1,y1,z1."),
+    ] = None,
     threshold: Annotated[
         float, typer.Option(help="Occupancy threshold as a probability (0.5 = log-odds 0).")
     ] = 0.5,
 ) -> None:
-    """Write the occupied voxels of a chunk folder as a PLY point cloud (voxel centres, metres).
+    """Write a saved map for other tools: PLY / PCD point clouds or an upstream Bonxai file.
 
-    Open the file in any point cloud viewer (CloudCompare, MeshLab, Open3D). Unreadable chunk
-    files are skipped with a warning.
+    The store is read chunk by chunk (memory stays at one chunk whatever its size) and each
+    chunk is verified: a corrupt chunk is reported and left out, and the exit code is 1. Open
+    PLY/PCD in CloudCompare, MeshLab or Open3D. The output is written to a temporary file
+    and renamed, so an interrupted export never leaves a half-written file.
     """
-    from rolling_bonxai.folder_tools import export_ply
+    from rolling_bonxai.export import export_store, export_upstream
 
     console = _stdout()
     with _mapped_errors():
-        count, skipped = export_ply(
-            folder, out, binary=binary, threshold_logodds=_threshold_logodds(threshold)
+        box = _parse_bbox(bbox) if bbox is not None else None
+        if fmt is ExportFormat.bonxai:
+            if free or probability or box is not None:
+                raise _fail("--free, --probability and --bbox apply to ply and pcd only")
+            upstream = export_upstream(folder, out)
+            console.print(
+                f"wrote {upstream.cells:,} cells to {out} (upstream Bonxai ProbabilisticMap, "
+                f"{upstream.resolution:g} m; {upstream.clamped} log-odds clamped to 28 bits)",
+                highlight=False,
+            )
+            bad = list(upstream.bad_chunks)
+        else:
+            report = export_store(
+                folder,
+                out,
+                fmt="ply" if fmt is ExportFormat.ply else "pcd",
+                include_free=free,
+                with_probability=probability,
+                bbox_m=box,
+                threshold_logodds=_threshold_logodds(threshold),
+                binary=binary,
+            )
+            what = "occupied voxel centres" if not free else "voxel centres"
+            extra = f" ({report.occupied:,} occupied, {report.free:,} free)" if free else ""
+            console.print(
+                f"wrote {report.points:,} {what} to {out}{extra}; {report.chunks_read} chunks read",
+                highlight=False,
+            )
+            bad = list(report.bad_chunks)
+    for chunk in bad:
+        console.print(f"not exported: {chunk.path}: {chunk.reason}", highlight=False)
+    if bad:
+        raise _fail(f"{len(bad)} chunk files could not be read and were left out", EXIT_FAILED)
+
+
+def _parse_bbox(text: str) -> tuple[float, float, float, float, float, float]:
+    from rolling_bonxai.errors import ConfigError
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6 or not all(map(math.isfinite, values)):
+        raise ConfigError(f"--bbox {text!r}: expected six numbers x0,y0,z0,x1,y1,z1 (metres)")
+    x0, y0, z0, x1, y1, z1 = values
+    if x1 < x0 or y1 < y0 or z1 < z0:
+        raise ConfigError(f"--bbox {text!r}: the second corner must not be below the first")
+    return x0, y0, z0, x1, y1, z1
+
+
+@app.command("import-cpp")
+def import_cpp(
+    source: Annotated[Path, typer.Argument(help="C++ Rolling-Bonxai chunk folder (read only).")],
+    destination: Annotated[Path, typer.Argument(help="New chunk store folder to write.")],
+    params: Annotated[
+        Path | None,
+        typer.Option(help="Parameters YAML giving the resolution and chunk size of the source."),
+    ] = None,
+    resolution: Annotated[
+        float | None, typer.Option(help="Voxel edge of the source, metres (overrides --params).")
+    ] = None,
+    chunk_size: Annotated[
+        float | None, typer.Option(help="Chunk edge of the source, metres (overrides --params).")
+    ] = None,
+) -> None:
+    """Convert a C++ Rolling-Bonxai folder into a store, every voxel in the chunk that owns it.
+
+    The C++ map stored some voxels in a neighbouring chunk (and some twice); read as they
+    are, those would be lost. Duplicates keep the copy with the largest |log-odds|.
+    """
+    from rolling_bonxai.export import import_cpp_folder
+
+    console = _stdout()
+    with _mapped_errors():
+        overrides: dict[str, object] = {}
+        if resolution is not None:
+            overrides["occupancy.resolution"] = resolution
+        if chunk_size is not None:
+            overrides["rolling.coordinate_system.chunk_size"] = chunk_size
+        p = _load_params(params, overrides)
+        report = import_cpp_folder(
+            source,
+            destination,
+            resolution=p.occupancy.resolution,
+            chunk_size=p.rolling.coordinate_system.chunk_size,
         )
-    note = f" ({skipped} unreadable chunk files skipped)" if skipped else ""
-    console.print(f"wrote {count:,} occupied voxel centres to {out}{note}", highlight=False)
+    sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+    console.print(
+        f"imported {report.cells_written:,} cells into {destination} "
+        f"({report.cells_moved:,} moved to the chunk that owns them)",
+        highlight=False,
+    )
+
+
+@app.command("import-bonxai")
+def import_bonxai(
+    grid_file: Annotated[Path, typer.Argument(help="Upstream Bonxai ProbabilisticMap file.")],
+    destination: Annotated[Path, typer.Argument(help="New chunk store folder to write.")],
+    chunk_size: Annotated[
+        float, typer.Option(help="Chunk edge, metres (a whole number of voxels).")
+    ] = 5.0,
+) -> None:
+    """Turn an upstream Bonxai ProbabilisticMap file into a chunk store."""
+    from rolling_bonxai.export import import_upstream_to_store
+
+    with _mapped_errors():
+        report = import_upstream_to_store(grid_file, destination, chunk_size=chunk_size)
+    _stdout().print(
+        f"imported {report.cells:,} cells into {report.chunks_written} chunks in {destination}",
+        highlight=False,
+    )
 
 
 @app.command("dump-params")

@@ -41,7 +41,7 @@ def test_export_pcd_with_free_voxels_probability_and_a_box(tmp_path: Path) -> No
             "--probability",
             "--bbox",
             "-1,-1,-1,1.0,1,1",
-        ],  # fmt: skip
+        ],
     )
     assert result.exit_code == 0, result.output
     header, body = _pcd_points(out)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any
 
 import numpy as np
@@ -397,3 +398,30 @@ def test_ingest_rosbags_tf_messages() -> None:
     assert buf.frames() == ["base_link", "odom", "velodyne"]
     t = buf.lookup_transform("odom", "velodyne", 5 * S + 750_000_000)
     np.testing.assert_allclose(t.translation, [2.0, 0.0, 1.5])
+
+
+def test_concurrent_writer_and_reader_threads() -> None:
+    buf = TfBuffer(cache_time_s=100.0)
+    ms = S // 1000
+    buf.set_transform("odom", "base", ms, Transform.from_xyz_xyzw([1.0, 0, 0]))
+    buf.set_transform("base", "lidar", 0, Transform.from_xyz_xyzw([0, 0, 1.0]), static=True)
+    errors: list[BaseException] = []
+
+    def write() -> None:
+        try:
+            for i in range(2, 3000):
+                buf.set_transform("odom", "base", i * ms, Transform.from_xyz_xyzw([float(i), 0, 0]))
+        except BaseException as err:  # pragma: no cover - reported below
+            errors.append(err)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    checked = 0
+    while writer.is_alive() or checked == 0:
+        stamp = buf.latest_common_time("odom", "lidar")
+        t = buf.lookup_transform("odom", "lidar", stamp)
+        assert t.translation.tolist() == [stamp / ms, 0.0, 1.0]
+        checked += 1
+    writer.join()
+    assert not errors
+    assert buf.sample_count() == 2999

@@ -301,7 +301,10 @@ def decode_xyz(cloud: PointCloud2, *, dtype: DTypeLike = np.float64) -> NDArray[
     dx, dy, dz = (_field_dtype(cloud, f) for f in (fx, fy, fz))
     step = dx.itemsize
     if dx == dy == dz and fy.offset == fx.offset + step and fz.offset == fx.offset + 2 * step:
-        return _view(cloud, fx.offset, dx, 3).astype(dtype).reshape(n, 3)
+        view = _view(cloud, fx.offset, dx, 3)
+        if not dx.isnative and dx.newbyteorder("=") != np.dtype(dtype):
+            view = view.astype(dx.newbyteorder("="))  # byte swap apart from the cast: 2x faster
+        return view.astype(dtype).reshape(n, 3)
     out = np.zeros((cloud.height, cloud.width, 3), dtype=dtype)
     for i, (f, dt) in enumerate(((fx, dx), (fy, dy), (fz, dz))):
         out[:, :, i] = _view(cloud, f.offset, dt, 1)[:, :, 0]
@@ -364,7 +367,7 @@ def _check_points(points: NDArray[Any]) -> NDArray[np.float32]:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3); got {pts.shape}")
-    return np.ascontiguousarray(pts, dtype=np.float32)
+    return np.ascontiguousarray(pts, dtype="<f4")  # explicit little-endian, as the cloud says
 
 
 _XYZ_FIELDS = (
@@ -389,8 +392,6 @@ def encode_xyz(points: NDArray[Any], *, frame_id: str, stamp_ns: int) -> PointCl
     pts = _check_points(points)
     n = pts.shape[0]
     data = pts.view(np.uint8).reshape(-1)
-    if data.dtype.byteorder == ">":  # pragma: no cover - big-endian hosts only
-        data = pts.astype("<f4").view(np.uint8).reshape(-1)
     return PointCloud2(
         frame_id=frame_id,
         stamp_ns=int(stamp_ns),
@@ -403,9 +404,6 @@ def encode_xyz(points: NDArray[Any], *, frame_id: str, stamp_ns: int) -> PointCl
         data=data,
         is_dense=bool(np.isfinite(pts).all()),
     )
-
-
-_XYZRGB_DTYPE = np.dtype({"names": ["xyz", "rgb"], "formats": [("<f4", (3,)), "<u4"]})
 
 
 def encode_xyzrgb(
@@ -432,10 +430,10 @@ def encode_xyzrgb(
     if colours.dtype != np.uint8:
         raise ValueError(f"rgb must be uint8; got {colours.dtype}")
     n = pts.shape[0]
-    records = np.zeros(n, dtype=_XYZRGB_DTYPE)
-    records["xyz"] = pts
+    records = np.zeros((n, 4), dtype="<f4")  # x, y, z, then rgb whose bits are 0x00RRGGBB
+    records[:, :3] = pts
     c = colours.astype(np.uint32)
-    records["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    records.view("<u4")[:, 3] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
     fields = (*_XYZ_FIELDS, PointField("rgb", 12, FLOAT32))
     return PointCloud2(
         frame_id=frame_id,
@@ -467,7 +465,14 @@ _RAMP_RGB = np.array(
     ],
     dtype=np.float64,
 )
-_RAMP_POS = np.linspace(0.0, 1.0, len(_RAMP_RGB))
+_RAMP_LUT = np.stack(
+    [
+        np.rint(np.interp(np.linspace(0.0, 1.0, 256), np.linspace(0.0, 1.0, 9), _RAMP_RGB[:, c]))
+        for c in range(3)
+    ],
+    axis=1,
+).astype(np.uint8)
+"""(256, 3) uint8: the ramp sampled at 256 even steps."""
 
 
 def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
@@ -478,19 +483,19 @@ def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
             height is equal, all points get the middle colour.
 
     Returns:
-        (N, 3) uint8 ``r, g, b``.
+        (N, 3) uint8 ``r, g, b`` (256 levels along the ramp).
     """
     heights = np.asarray(z, dtype=np.float64).reshape(-1)
     finite = np.isfinite(heights)
-    t = np.zeros(heights.shape[0], dtype=np.float64)
-    if finite.any():
-        lo = float(heights[finite].min())
-        hi = float(heights[finite].max())
+    index = np.zeros(heights.shape[0], dtype=np.intp)
+    if finite.all():
+        lo, hi = (float(heights.min()), float(heights.max())) if heights.size else (0.0, 0.0)
         if hi > lo:
-            t[finite] = (heights[finite] - lo) / (hi - lo)
+            index[:] = (heights - lo) * (255.0 / (hi - lo)) + 0.5
         else:
-            t[finite] = 0.5
-    out = np.zeros((heights.shape[0], 3), dtype=np.uint8)
-    for channel in range(3):
-        out[:, channel] = np.rint(np.interp(t, _RAMP_POS, _RAMP_RGB[:, channel]))
-    return out
+            index[:] = 128
+    elif finite.any():
+        good = heights[finite]
+        lo, hi = float(good.min()), float(good.max())
+        index[finite] = (good - lo) * (255.0 / (hi - lo)) + 0.5 if hi > lo else 128
+    return _RAMP_LUT[index]

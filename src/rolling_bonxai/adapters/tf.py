@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -377,6 +378,9 @@ def _format_ns(stamp_ns: int) -> str:
 class TfBuffer:
     """Static and dynamic transforms between named frames, with tf2 lookup semantics.
 
+    Thread-safe: one lock guards the tree, so TF callbacks and lookups may run on
+    different threads.
+
     Args:
         cache_time_s: Dynamic samples older than the edge's newest sample minus this are
             pruned (tf2's cache time). Samples that arrive already older than that are
@@ -397,6 +401,7 @@ class TfBuffer:
         self._cache_ns = int(cache_time_s * _NS_PER_S)
         self._edges: dict[str, _Edge] = {}  # child -> edge to its parent
         self._frames: set[str] = set()
+        self._lock = threading.Lock()
         self.dropped_old = 0
         """Dynamic samples dropped because they were older than the cache window on arrival."""
         self.rejected = 0
@@ -435,6 +440,12 @@ class TfBuffer:
             )
         if parent == child:
             raise CycleError(f"transform from frame {parent!r} to itself refused")
+        with self._lock:
+            self._store(parent, child, int(stamp_ns), transform, static)
+
+    def _store(
+        self, parent: str, child: str, stamp: int, transform: Transform, static: bool
+    ) -> None:
         edge = self._edges.get(child)
         if edge is None:
             self._check_no_cycle(parent, child)
@@ -457,7 +468,6 @@ class TfBuffer:
             return
         history = edge.history
         assert history is not None
-        stamp = int(stamp_ns)
         if len(history) and stamp < history.newest_ns - self._cache_ns:
             self.dropped_old += 1
             if self.dropped_old == 1:
@@ -530,19 +540,22 @@ class TfBuffer:
 
     def frames(self) -> list[str]:
         """Every frame seen, sorted."""
-        return sorted(self._frames)
+        with self._lock:
+            return sorted(self._frames)
 
     def sample_count(self) -> int:
         """Dynamic samples held over all edges (bounded by the cache window)."""
-        return sum(len(e.history) for e in self._edges.values() if e.history is not None)
+        with self._lock:
+            return sum(len(e.history) for e in self._edges.values() if e.history is not None)
 
     def capacity(self) -> int:
         """Dynamic sample slots allocated over all edges (at most about twice the count)."""
-        return sum(e.history.capacity for e in self._edges.values() if e.history is not None)
+        with self._lock:
+            return sum(e.history.capacity for e in self._edges.values() if e.history is not None)
 
     def _check_frame(self, frame: str, role: str) -> None:
         if frame not in self._frames:
-            known = self.frames()
+            known = sorted(self._frames)
             listed = ", ".join(repr(f) for f in known[:20]) + (" ..." if len(known) > 20 else "")
             raise LookupError_(
                 f"{role} frame {frame!r} does not exist in the TF buffer; known frames: "
@@ -588,8 +601,9 @@ class TfBuffer:
         target, source = _strip(target), _strip(source)
         if target == source:
             return 0
-        up, down = self._chains(target, source)
-        return self._latest_common_ns(up + down)
+        with self._lock:
+            up, down = self._chains(target, source)
+            return self._latest_common_ns(up + down)
 
     def _edge_at(self, child: str, stamp_ns: int) -> Transform:
         edge = self._edges[child]
@@ -625,16 +639,19 @@ class TfBuffer:
         target, source = _strip(target), _strip(source)
         if target == source:
             return Transform.identity()
-        up, down = self._chains(target, source)
-        stamp = int(stamp_ns)
-        if stamp == 0:
-            stamp = self._latest_common_ns(up + down)
+        with self._lock:
+            up, down = self._chains(target, source)
+            stamp = int(stamp_ns)
+            if stamp == 0:
+                stamp = self._latest_common_ns(up + down)
+            up_edges = [self._edge_at(child, stamp) for child in up]
+            down_edges = [self._edge_at(child, stamp) for child in down]
         ancestor_from_source = Transform.identity()
-        for child in up:  # source, its parent, ... up to below the common ancestor
-            ancestor_from_source = self._edge_at(child, stamp).compose(ancestor_from_source)
+        for edge in up_edges:  # source's edge first, up to just below the common ancestor
+            ancestor_from_source = edge.compose(ancestor_from_source)
         ancestor_from_target = Transform.identity()
-        for child in down:
-            ancestor_from_target = self._edge_at(child, stamp).compose(ancestor_from_target)
+        for edge in down_edges:
+            ancestor_from_target = edge.compose(ancestor_from_target)
         return ancestor_from_target.inverse().compose(ancestor_from_source)
 
     def can_transform(self, target: str, source: str, stamp_ns: int) -> bool:

@@ -191,16 +191,20 @@ class Transform:
                 f"translation must have 3 values and rotation_xyzw 4; got {t.shape[0]} and "
                 f"{q.shape[0]}"
             )
-        if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        tx, ty, tz = t.tolist()
+        qx, qy, qz, qw = q.tolist()
+        norm = math.hypot(qx, qy, qz, qw)
+        if not math.isfinite(tx + ty + tz + norm):  # any NaN or inf makes the sum non-finite
             raise TfError(
                 f"transform has non-finite values: translation {t.tolist()}, "
                 f"rotation_xyzw {q.tolist()}"
             )
-        norm = float(np.linalg.norm(q))
         if norm < 1e-12:
             raise TfError(f"rotation_xyzw {q.tolist()} has zero length; it is not a rotation")
         object.__setattr__(self, "translation", _readonly(t))
-        object.__setattr__(self, "rotation_xyzw", _readonly(q / norm))
+        if norm != 1.0:
+            q /= norm
+        object.__setattr__(self, "rotation_xyzw", _readonly(q))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Transform):
@@ -221,7 +225,7 @@ class Transform:
     @staticmethod
     def identity() -> Transform:
         """The identity transform."""
-        return Transform(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+        return _trusted(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
 
     @staticmethod
     def from_xyz_xyzw(
@@ -254,7 +258,8 @@ class Transform:
     def compose(self, other: Transform) -> Transform:
         """``self ∘ other``: with ``self = a_from_b`` and ``other = b_from_c``, ``a_from_c``."""
         t = self.translation + _quat_matrix(self.rotation_xyzw) @ other.translation
-        return Transform(t, _quat_mul(self.rotation_xyzw, other.rotation_xyzw))
+        q = _quat_mul(self.rotation_xyzw, other.rotation_xyzw)
+        return _trusted(t, q / math.sqrt(float(q @ q)))
 
     def __matmul__(self, other: Transform) -> Transform:
         return self.compose(other)
@@ -263,7 +268,7 @@ class Transform:
         """``child_from_parent``."""
         qx, qy, qz, qw = self.rotation_xyzw
         q_inv = np.array([-qx, -qy, -qz, qw])
-        return Transform(-(_quat_matrix(q_inv) @ self.translation), q_inv)
+        return _trusted(-(_quat_matrix(q_inv) @ self.translation), q_inv)
 
     def apply(self, points: NDArray[Any]) -> FloatArray:
         """Map (N, 3) points from the child frame into the parent frame (float64, metres)."""
@@ -271,6 +276,24 @@ class Transform:
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3); got {p.shape}")
         return p @ _quat_matrix(self.rotation_xyzw).T + self.translation
+
+
+def _trusted(translation: FloatArray, rotation_xyzw: FloatArray) -> Transform:
+    """A Transform from arrays already checked: fresh float64 (3,) and unit (4,) arrays."""
+    out = object.__new__(Transform)
+    object.__setattr__(out, "translation", _readonly(translation))
+    object.__setattr__(out, "rotation_xyzw", _readonly(rotation_xyzw))
+    return out
+
+
+def _chain(edges: list[Transform]) -> Transform:
+    """``edges[-1] ∘ ... ∘ edges[0]``; the identity for no edges."""
+    if not edges:
+        return Transform.identity()
+    out = edges[0]
+    for edge in edges[1:]:
+        out = edge.compose(out)
+    return out
 
 
 class _History:
@@ -353,7 +376,7 @@ class _History:
         i = self.start + int(np.searchsorted(live, stamp_ns))
         s1 = int(self.stamps[i])
         if s1 == stamp_ns:
-            return self.trans[i], self.quats[i]
+            return self.trans[i].copy(), self.quats[i].copy()
         s0 = int(self.stamps[i - 1])
         w = (stamp_ns - s0) / (s1 - s0)
         t = self.trans[i - 1] + w * (self.trans[i] - self.trans[i - 1])
@@ -624,7 +647,7 @@ class TfBuffer:
                 oldest_ns=h.oldest_ns,
                 newest_ns=h.newest_ns,
             )
-        return Transform(sample[0], sample[1])
+        return _trusted(sample[0], sample[1])
 
     def lookup_transform(self, target: str, source: str, stamp_ns: int) -> Transform:
         """``target_from_source`` at ``stamp_ns`` (0: the latest common time).
@@ -646,13 +669,11 @@ class TfBuffer:
                 stamp = self._latest_common_ns(up + down)
             up_edges = [self._edge_at(child, stamp) for child in up]
             down_edges = [self._edge_at(child, stamp) for child in down]
-        ancestor_from_source = Transform.identity()
-        for edge in up_edges:  # source's edge first, up to just below the common ancestor
-            ancestor_from_source = edge.compose(ancestor_from_source)
-        ancestor_from_target = Transform.identity()
-        for edge in down_edges:
-            ancestor_from_target = edge.compose(ancestor_from_target)
-        return ancestor_from_target.inverse().compose(ancestor_from_source)
+        # edges run from the frame's own edge up to just below the common ancestor
+        ancestor_from_source = _chain(up_edges)
+        if not down_edges:
+            return ancestor_from_source
+        return _chain(down_edges).inverse().compose(ancestor_from_source)
 
     def can_transform(self, target: str, source: str, stamp_ns: int) -> bool:
         """Whether :meth:`lookup_transform` would succeed."""

@@ -12,6 +12,7 @@ The clouds are built with numpy structured arrays; ``bytes`` data, as a bag read
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +32,7 @@ from rolling_bonxai.adapters.pointcloud2 import (
     encode_xyzrgb,
     height_colors,
 )
+from rolling_bonxai.adapters.tf import TfBuffer, Transform
 
 _CODES = {"f4": 7, "f8": 8, "i2": 3, "u2": 4, "u1": 2}
 
@@ -118,6 +120,30 @@ def main() -> None:
     rgb_us = timed(lambda: encode_xyzrgb(pts, rgb, frame_id="m", stamp_ns=0))
     print(f"| encode_xyzrgb | {rgb_us:.0f} |")
     print(f"| height_colors | {timed(lambda: height_colors(pts[:, 2])):.0f} |")
+    _bench_tf(timed)
+
+
+def _bench_tf(timed: Callable[[Callable[[], Any]], float]) -> None:
+    """TF buffer: one 100 Hz dynamic edge between two static ones, as a robot has."""
+    s = 1_000_000_000
+    buf = TfBuffer(cache_time_s=10.0)
+    buf.set_transform("map", "odom", 0, Transform.identity(), static=True)
+    for i in range(1000):
+        yaw = i / 200
+        q = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+        buf.set_transform("odom", "base", i * s // 100, Transform.from_xyz_xyzw([i, 0, 0], q))
+    buf.set_transform("base", "lidar", 0, Transform.from_xyz_xyzw([0.1, 0, 1]), static=True)
+    stamp = [10 * s]
+    same = Transform.identity()
+
+    def append() -> None:
+        stamp[0] += s // 100
+        buf.set_transform("odom", "base", stamp[0], same)
+
+    print("\n| TF | µs |\n| --- | ---: |")
+    lookup = timed(lambda: buf.lookup_transform("map", "lidar", 5 * s + s // 300))
+    print(f"| lookup_transform map <- lidar (3 edges, interpolated) | {lookup:.1f} |")
+    print(f"| set_transform (append + prune) | {timed(append):.1f} |")
 
 
 if __name__ == "__main__":

@@ -473,6 +473,10 @@ _RAMP_LUT = np.stack(
     axis=1,
 ).astype(np.uint8)
 """(256, 3) uint8: the ramp sampled at 256 even steps."""
+_RAMP_LUT_PACKED = np.concatenate([_RAMP_LUT, np.zeros((256, 1), np.uint8)], axis=1).view(
+    np.uint32
+)[:, 0]
+"""(256,) the same colours as 4-byte words (r, g, b, 0 in memory order) for one fast gather."""
 
 
 def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
@@ -486,16 +490,17 @@ def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
         (N, 3) uint8 ``r, g, b`` (256 levels along the ramp).
     """
     heights = np.asarray(z, dtype=np.float64).reshape(-1)
+    n = heights.shape[0]
     finite = np.isfinite(heights)
-    index = np.zeros(heights.shape[0], dtype=np.intp)
-    if finite.all():
-        lo, hi = (float(heights.min()), float(heights.max())) if heights.size else (0.0, 0.0)
-        if hi > lo:
-            index[:] = (heights - lo) * (255.0 / (hi - lo)) + 0.5
-        else:
-            index[:] = 128
-    elif finite.any():
-        good = heights[finite]
+    all_finite = bool(finite.all())
+    good = heights if all_finite else heights[finite]
+    level = np.zeros(n, dtype=np.float64)
+    if good.size:
         lo, hi = float(good.min()), float(good.max())
-        index[finite] = (good - lo) * (255.0 / (hi - lo)) + 0.5 if hi > lo else 128
-    return _RAMP_LUT[index]
+        scaled = (good - lo) * (255.0 / (hi - lo)) + 0.5 if hi > lo else np.full(good.size, 128.0)
+        if all_finite:
+            level = scaled
+        else:
+            level[finite] = scaled
+    rgb0 = np.take(_RAMP_LUT_PACKED, level.astype(np.intp))
+    return np.ascontiguousarray(rgb0.view(np.uint8).reshape(n, 4)[:, :3])

@@ -425,3 +425,19 @@ def test_concurrent_writer_and_reader_threads() -> None:
     writer.join()
     assert not errors
     assert buf.sample_count() == 2999
+
+
+def test_rejected_transforms_are_logged_once_per_edge(caplog: pytest.LogCaptureFixture) -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    buf = TfBuffer()
+    buf.set_transform("base", "lidar", 0, Transform.identity(), static=True)
+    # the same edge on /tf as well: refused (it is static), counted each time, logged once
+    msg = _tf_message(ts, [("base", "lidar", 5 * S, [0.0, 0.0, 0.0], [0, 0, 0, 1])])
+    with caplog.at_level("WARNING", logger="rolling_bonxai.adapters.tf"):
+        for _ in range(5):
+            assert buf.ingest_tf_message(msg, static=False) == 0
+    assert buf.rejected == 5
+    warnings = [r for r in caplog.records if "skipping transform" in r.getMessage()]
+    assert len(warnings) == 1 and "is static" in warnings[0].getMessage()

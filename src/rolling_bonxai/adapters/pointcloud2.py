@@ -107,9 +107,11 @@ class PointField:
     count: int = 1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class PointCloud2:
     """A ``sensor_msgs/PointCloud2`` as plain data (no ROS types).
+
+    Compared by identity (``data`` may be a numpy array, which has no single truth value).
 
     The layout is validated on construction (every field with a known datatype fits in
     ``point_step``, rows fit in ``row_step``, ``data`` holds ``height`` rows); a

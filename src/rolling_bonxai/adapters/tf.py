@@ -425,6 +425,7 @@ class TfBuffer:
         self._edges: dict[str, _Edge] = {}  # child -> edge to its parent
         self._frames: set[str] = set()
         self._lock = threading.Lock()
+        self._warned: set[tuple[str, str, str]] = set()
         self.dropped_old = 0
         """Dynamic samples dropped because they were older than the cache window on arrival."""
         self.rejected = 0
@@ -528,7 +529,7 @@ class TfBuffer:
         ``.child_frame_id``, ``.transform.translation.x/y/z`` and
         ``.transform.rotation.x/y/z/w``, as rosbags and DDS IDL bindings give them.
         Transforms that cannot be stored (non-finite values, empty names, a cycle or second
-        parent) are skipped, counted in :attr:`rejected` and logged once each kind.
+        parent) are skipped, counted in :attr:`rejected` and logged once per kind and edge.
 
         Returns:
             The number of transforms stored (dropped old samples count as stored).
@@ -552,9 +553,16 @@ class TfBuffer:
                 )
             except (TfError, ValueError) as err:
                 self.rejected += 1
-                log.warning(
-                    "skipping transform %r -> %r: %s", ts.header.frame_id, ts.child_frame_id, err
-                )
+                key = (type(err).__name__, str(ts.header.frame_id), str(ts.child_frame_id))
+                if key not in self._warned and len(self._warned) < 1000:
+                    self._warned.add(key)
+                    log.warning(
+                        "skipping transform %r -> %r: %s (further ones like it are only counted "
+                        "in TfBuffer.rejected)",
+                        ts.header.frame_id,
+                        ts.child_frame_id,
+                        err,
+                    )
                 continue
             stored += 1
         return stored

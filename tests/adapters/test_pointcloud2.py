@@ -432,3 +432,46 @@ def test_height_colors_ramp() -> None:
     flat = height_colors(np.full(4, 3.0))
     assert (flat == flat[0]).all() and flat[0].tolist() != [48, 18, 59]
     assert height_colors(np.zeros(0)).shape == (0, 3)
+
+
+_NUMPY_CODES = ["i1", "u1", "i2", "u2", "i4", "u4", "f4", "f8"]
+
+
+@st.composite
+def _layouts(draw: st.DrawFn) -> tuple[NDArray[Any], int, bool]:
+    """A random structured layout: field order, types, counts, padding, byte order, rows."""
+    order = ">" if draw(st.booleans()) else "<"
+    names = ["x", "y", "z"] + [f"extra{i}" for i in range(draw(st.integers(0, 2)))]
+    names = draw(st.permutations(names))
+    formats: list[Any] = []
+    offsets: list[int] = []
+    offset = 0
+    for name in names:
+        offset += draw(st.integers(0, 3))  # padding before the field (unaligned on purpose)
+        code = order + draw(st.sampled_from(_NUMPY_CODES))
+        count = 1 if name in "xyz" else draw(st.integers(1, 3))
+        formats.append(code if count == 1 else (code, (count,)))
+        offsets.append(offset)
+        offset += np.dtype(code).itemsize * count
+    itemsize = offset + draw(st.integers(0, 5))
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": itemsize})
+    h, w = draw(st.integers(1, 3)), draw(st.integers(0, 5))
+    raw = draw(st.binary(min_size=h * w * itemsize, max_size=h * w * itemsize))
+    records = np.frombuffer(raw, dtype=dt).reshape(h, w).copy()
+    return records, draw(st.integers(0, 6)), order == ">"
+
+
+@settings(max_examples=150, deadline=None)
+@given(_layouts())
+def test_decode_any_layout(layout: tuple[NDArray[Any], int, bool]) -> None:
+    records, row_pad, bigendian = layout
+    cloud = _cloud(records, row_pad=row_pad, bigendian=bigendian)
+    flat = records.reshape(-1)
+    expected = np.stack([flat[c].astype(np.float64) for c in "xyz"], axis=1).reshape(-1, 3)
+    np.testing.assert_array_equal(decode_xyz(cloud), expected)
+    assert decode_xyz(cloud).flags.c_contiguous
+    for name in records.dtype.names or ():
+        got = decode_field(cloud, name)
+        want = flat[name]
+        assert got.dtype.isnative and got.dtype == want.dtype.newbyteorder("=")
+        np.testing.assert_array_equal(got, want)

@@ -411,7 +411,7 @@ class TfBuffer:
 
     Example:
         >>> buf = TfBuffer()
-        >>> buf.set_transform("map", "base", 10, Transform([1, 0, 0], [0, 0, 0, 1]))
+        >>> buf.set_transform("map", "base", 10, Transform.from_xyz_xyzw([1, 0, 0]))
         >>> buf.lookup_transform("map", "base", 10).translation.tolist()
         [1.0, 0.0, 0.0]
     """

@@ -27,6 +27,7 @@ from rolling_bonxai.adapters import (
 )
 from rolling_bonxai.adapters.pointcloud2 import FLOAT32, FLOAT64, INT16, UINT8
 from rolling_bonxai.errors import RollingBonxaiError
+from tests.adapters.rosmsgs import STORES, header, through_bytes, typestore
 
 # sensor_msgs/PointField datatypes by (numpy kind, itemsize), written out independently.
 _DATATYPE = {
@@ -376,11 +377,10 @@ def test_from_duck_typed_message(kind: str) -> None:
     np.testing.assert_array_equal(decode_xyz(cloud), [[1, 2, 3], [4, 5, 6]])
 
 
-def test_from_rosbags_message_is_zero_copy() -> None:
-    from rosbags.typesys import Stores, get_typestore
-
-    typestore = get_typestore(Stores.ROS2_HUMBLE)
-    t = typestore.types
+@STORES
+def test_from_rosbags_message_is_zero_copy(store: str) -> None:
+    ts = typestore(store)
+    t = ts.types
     dt = np.dtype(
         {
             "names": ["x", "y", "z", "i"],
@@ -395,11 +395,9 @@ def test_from_rosbags_message_is_zero_copy() -> None:
         t["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=7, count=1)
         for n, o in (("x", 0), ("y", 4), ("z", 8), ("i", 12))
     ]
-    header = t["std_msgs/msg/Header"](
-        stamp=t["builtin_interfaces/msg/Time"](sec=3, nanosec=9), frame_id="/os_sensor"
-    )
+    head = header(ts, 3_000_000_009, "/os_sensor")
     msg = t["sensor_msgs/msg/PointCloud2"](
-        header=header,
+        header=head,
         height=1,
         width=5,
         fields=fields,
@@ -409,9 +407,7 @@ def test_from_rosbags_message_is_zero_copy() -> None:
         data=rec.view(np.uint8),
         is_dense=True,
     )
-    back: Any = typestore.deserialize_cdr(
-        typestore.serialize_cdr(msg, msg.__msgtype__), msg.__msgtype__
-    )
+    back: Any = through_bytes(ts, msg)
     cloud = from_ros_message(back)
     assert np.shares_memory(np.asarray(cloud.data), back.data)
     assert cloud.frame_id == "/os_sensor" and cloud.stamp_ns == 3_000_000_009
@@ -467,7 +463,8 @@ def test_decode_any_layout(layout: tuple[NDArray[Any], int, bool]) -> None:
     records, row_pad, bigendian = layout
     cloud = _cloud(records, row_pad=row_pad, bigendian=bigendian)
     flat = records.reshape(-1)
-    expected = np.stack([flat[c].astype(np.float64) for c in "xyz"], axis=1).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):  # random bytes include signalling NaNs
+        expected = np.stack([flat[c].astype(np.float64) for c in "xyz"], axis=1).reshape(-1, 3)
     np.testing.assert_array_equal(decode_xyz(cloud), expected)
     assert decode_xyz(cloud).flags.c_contiguous
     for name in records.dtype.names or ():

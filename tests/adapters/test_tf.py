@@ -22,6 +22,7 @@ from rolling_bonxai.adapters import (
     Transform,
 )
 from rolling_bonxai.errors import RollingBonxaiError
+from tests.adapters.rosmsgs import STORES, header, through_bytes, typestore
 
 S = 1_000_000_000  # ns per second
 
@@ -357,10 +358,7 @@ def _tf_message(typestore: Any, items: list[tuple[str, str, int, list[float], li
     for parent, child, stamp_ns, xyz, xyzw in items:
         transforms.append(
             t["geometry_msgs/msg/TransformStamped"](
-                header=t["std_msgs/msg/Header"](
-                    stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // S, nanosec=stamp_ns % S),
-                    frame_id=parent,
-                ),
+                header=header(typestore, stamp_ns, parent),
                 child_frame_id=child,
                 transform=t["geometry_msgs/msg/Transform"](
                     translation=t["geometry_msgs/msg/Vector3"](x=xyz[0], y=xyz[1], z=xyz[2]),
@@ -371,14 +369,12 @@ def _tf_message(typestore: Any, items: list[tuple[str, str, int, list[float], li
             )
         )
     msg = t["tf2_msgs/msg/TFMessage"](transforms=transforms)
-    # round trip through CDR bytes, as a bag reader would hand it over
-    return typestore.deserialize_cdr(typestore.serialize_cdr(msg, msg.__msgtype__), msg.__msgtype__)
+    return through_bytes(typestore, msg)  # as a bag reader would hand it over
 
 
-def test_ingest_rosbags_tf_messages() -> None:
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+@STORES
+def test_ingest_rosbags_tf_messages(store: str) -> None:
+    ts = typestore(store)
     static = _tf_message(ts, [("base_link", "/velodyne", 0, [0.0, 0.0, 1.5], [0, 0, 0, 1])])
     dynamic_1 = _tf_message(
         ts,
@@ -428,9 +424,7 @@ def test_concurrent_writer_and_reader_threads() -> None:
 
 
 def test_rejected_transforms_are_logged_once_per_edge(caplog: pytest.LogCaptureFixture) -> None:
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts = typestore("ros2")
     buf = TfBuffer()
     buf.set_transform("base", "lidar", 0, Transform.identity(), static=True)
     # the same edge on /tf as well: refused (it is static), counted each time, logged once

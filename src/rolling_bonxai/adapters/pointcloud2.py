@@ -302,14 +302,16 @@ def decode_xyz(cloud: PointCloud2, *, dtype: DTypeLike = np.float64) -> NDArray[
         return np.zeros((0, 3), dtype=dtype)
     dx, dy, dz = (_field_dtype(cloud, f) for f in (fx, fy, fz))
     step = dx.itemsize
-    if dx == dy == dz and fy.offset == fx.offset + step and fz.offset == fx.offset + 2 * step:
-        view = _view(cloud, fx.offset, dx, 3)
-        if not dx.isnative and dx.newbyteorder("=") != np.dtype(dtype):
-            view = view.astype(dx.newbyteorder("="))  # byte swap apart from the cast: 2x faster
-        return view.astype(dtype).reshape(n, 3)
-    out = np.zeros((cloud.height, cloud.width, 3), dtype=dtype)
-    for i, (f, dt) in enumerate(((fx, dx), (fy, dy), (fz, dz))):
-        out[:, :, i] = _view(cloud, f.offset, dt, 1)[:, :, 0]
+    # signalling NaNs (garbage bytes) raise "invalid" when cast; they come out as quiet NaNs
+    with np.errstate(invalid="ignore"):
+        if dx == dy == dz and fy.offset == fx.offset + step and fz.offset == fx.offset + 2 * step:
+            view = _view(cloud, fx.offset, dx, 3)
+            if not dx.isnative and dx.newbyteorder("=") != np.dtype(dtype):
+                view = view.astype(dx.newbyteorder("="))  # swap apart from the cast: 2x faster
+            return view.astype(dtype).reshape(n, 3)
+        out = np.zeros((cloud.height, cloud.width, 3), dtype=dtype)
+        for i, (f, dt) in enumerate(((fx, dx), (fy, dy), (fz, dz))):
+            out[:, :, i] = _view(cloud, f.offset, dt, 1)[:, :, 0]
     return out.reshape(n, 3)
 
 

@@ -435,3 +435,19 @@ def test_rejected_transforms_are_logged_once_per_edge(caplog: pytest.LogCaptureF
     assert buf.rejected == 5
     warnings = [r for r in caplog.records if "skipping transform" in r.getMessage()]
     assert len(warnings) == 1 and "is static" in warnings[0].getMessage()
+
+
+def test_describe_and_clear() -> None:
+    buf = _robot()
+    assert buf.describe().splitlines() == [
+        "base -> camera: static",
+        "base -> lidar: static",
+        "map -> odom: static",
+        "odom -> base: 2 samples from 1.000 s to 3.000 s",
+    ]
+    buf.clear()
+    assert buf.frames() == [] and buf.describe() == "" and buf.sample_count() == 0
+    with pytest.raises(LookupError_):
+        buf.lookup_transform("map", "lidar", 0)
+    buf.set_transform("base", "lidar", 0, Transform.identity(), static=True)
+    assert buf.frames() == ["base", "lidar"]

@@ -574,6 +574,30 @@ class TfBuffer:
         with self._lock:
             return sorted(self._frames)
 
+    def clear(self) -> None:
+        """Forget every frame and transform (the counters are kept)."""
+        with self._lock:
+            self._edges.clear()
+            self._frames.clear()
+
+    def describe(self) -> str:
+        """The tree as text, one edge per line (``parent -> child: static`` or the span held).
+
+        For error messages and logs, like tf2's ``allFramesAsString``.
+        """
+        with self._lock:
+            lines = []
+            for child, edge in sorted(self._edges.items(), key=lambda kv: (kv[1].parent, kv[0])):
+                h = edge.history
+                if h is None:
+                    lines.append(f"{edge.parent} -> {child}: static")
+                else:
+                    lines.append(
+                        f"{edge.parent} -> {child}: {len(h)} samples from "
+                        f"{h.oldest_ns / _NS_PER_S:.3f} s to {h.newest_ns / _NS_PER_S:.3f} s"
+                    )
+            return "\n".join(lines)
+
     def sample_count(self) -> int:
         """Dynamic samples held over all edges (bounded by the cache window)."""
         with self._lock:

@@ -107,7 +107,7 @@ def main() -> None:
     def timed(fn: Callable[[], Any]) -> float:
         for _ in range(5):
             fn()
-        return median_time(fn, args.runs) * 1e6
+        return float(median_time(fn, args.runs)) * 1e6
 
     for label, cloud in cases.items():
         f64 = timed(lambda c=cloud: decode_xyz(c))  # type: ignore[misc]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,7 @@ from rolling_bonxai.adapters import (
     Transform,
 )
 from rolling_bonxai.errors import RollingBonxaiError
+from tests.adapters.rosmsgs import STORES, header, through_bytes, typestore
 
 S = 1_000_000_000  # ns per second
 
@@ -356,10 +358,7 @@ def _tf_message(typestore: Any, items: list[tuple[str, str, int, list[float], li
     for parent, child, stamp_ns, xyz, xyzw in items:
         transforms.append(
             t["geometry_msgs/msg/TransformStamped"](
-                header=t["std_msgs/msg/Header"](
-                    stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // S, nanosec=stamp_ns % S),
-                    frame_id=parent,
-                ),
+                header=header(typestore, stamp_ns, parent),
                 child_frame_id=child,
                 transform=t["geometry_msgs/msg/Transform"](
                     translation=t["geometry_msgs/msg/Vector3"](x=xyz[0], y=xyz[1], z=xyz[2]),
@@ -370,14 +369,12 @@ def _tf_message(typestore: Any, items: list[tuple[str, str, int, list[float], li
             )
         )
     msg = t["tf2_msgs/msg/TFMessage"](transforms=transforms)
-    # round trip through CDR bytes, as a bag reader would hand it over
-    return typestore.deserialize_cdr(typestore.serialize_cdr(msg, msg.__msgtype__), msg.__msgtype__)
+    return through_bytes(typestore, msg)  # as a bag reader would hand it over
 
 
-def test_ingest_rosbags_tf_messages() -> None:
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+@STORES
+def test_ingest_rosbags_tf_messages(store: str) -> None:
+    ts = typestore(store)
     static = _tf_message(ts, [("base_link", "/velodyne", 0, [0.0, 0.0, 1.5], [0, 0, 0, 1])])
     dynamic_1 = _tf_message(
         ts,
@@ -397,3 +394,60 @@ def test_ingest_rosbags_tf_messages() -> None:
     assert buf.frames() == ["base_link", "odom", "velodyne"]
     t = buf.lookup_transform("odom", "velodyne", 5 * S + 750_000_000)
     np.testing.assert_allclose(t.translation, [2.0, 0.0, 1.5])
+
+
+def test_concurrent_writer_and_reader_threads() -> None:
+    buf = TfBuffer(cache_time_s=100.0)
+    ms = S // 1000
+    buf.set_transform("odom", "base", ms, Transform.from_xyz_xyzw([1.0, 0, 0]))
+    buf.set_transform("base", "lidar", 0, Transform.from_xyz_xyzw([0, 0, 1.0]), static=True)
+    errors: list[BaseException] = []
+
+    def write() -> None:
+        try:
+            for i in range(2, 3000):
+                buf.set_transform("odom", "base", i * ms, Transform.from_xyz_xyzw([float(i), 0, 0]))
+        except BaseException as err:  # pragma: no cover - reported below
+            errors.append(err)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    checked = 0
+    while writer.is_alive() or checked == 0:
+        stamp = buf.latest_common_time("odom", "lidar")
+        t = buf.lookup_transform("odom", "lidar", stamp)
+        assert t.translation.tolist() == [stamp / ms, 0.0, 1.0]
+        checked += 1
+    writer.join()
+    assert not errors
+    assert buf.sample_count() == 2999
+
+
+def test_rejected_transforms_are_logged_once_per_edge(caplog: pytest.LogCaptureFixture) -> None:
+    ts = typestore("ros2")
+    buf = TfBuffer()
+    buf.set_transform("base", "lidar", 0, Transform.identity(), static=True)
+    # the same edge on /tf as well: refused (it is static), counted each time, logged once
+    msg = _tf_message(ts, [("base", "lidar", 5 * S, [0.0, 0.0, 0.0], [0, 0, 0, 1])])
+    with caplog.at_level("WARNING", logger="rolling_bonxai.adapters.tf"):
+        for _ in range(5):
+            assert buf.ingest_tf_message(msg, static=False) == 0
+    assert buf.rejected == 5
+    warnings = [r for r in caplog.records if "skipping transform" in r.getMessage()]
+    assert len(warnings) == 1 and "is static" in warnings[0].getMessage()
+
+
+def test_describe_and_clear() -> None:
+    buf = _robot()
+    assert buf.describe().splitlines() == [
+        "base -> camera: static",
+        "base -> lidar: static",
+        "map -> odom: static",
+        "odom -> base: 2 samples from 1.000 s to 3.000 s",
+    ]
+    buf.clear()
+    assert buf.frames() == [] and buf.describe() == "" and buf.sample_count() == 0
+    with pytest.raises(LookupError_):
+        buf.lookup_transform("map", "lidar", 0)
+    buf.set_transform("base", "lidar", 0, Transform.identity(), static=True)
+    assert buf.frames() == ["base", "lidar"]

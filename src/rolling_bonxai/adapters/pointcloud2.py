@@ -107,9 +107,11 @@ class PointField:
     count: int = 1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class PointCloud2:
     """A ``sensor_msgs/PointCloud2`` as plain data (no ROS types).
+
+    Compared by identity (``data`` may be a numpy array, which has no single truth value).
 
     The layout is validated on construction (every field with a known datatype fits in
     ``point_step``, rows fit in ``row_step``, ``data`` holds ``height`` rows); a
@@ -300,11 +302,16 @@ def decode_xyz(cloud: PointCloud2, *, dtype: DTypeLike = np.float64) -> NDArray[
         return np.zeros((0, 3), dtype=dtype)
     dx, dy, dz = (_field_dtype(cloud, f) for f in (fx, fy, fz))
     step = dx.itemsize
-    if dx == dy == dz and fy.offset == fx.offset + step and fz.offset == fx.offset + 2 * step:
-        return _view(cloud, fx.offset, dx, 3).astype(dtype).reshape(n, 3)
-    out = np.zeros((cloud.height, cloud.width, 3), dtype=dtype)
-    for i, (f, dt) in enumerate(((fx, dx), (fy, dy), (fz, dz))):
-        out[:, :, i] = _view(cloud, f.offset, dt, 1)[:, :, 0]
+    # signalling NaNs (garbage bytes) raise "invalid" when cast; they come out as quiet NaNs
+    with np.errstate(invalid="ignore"):
+        if dx == dy == dz and fy.offset == fx.offset + step and fz.offset == fx.offset + 2 * step:
+            view = _view(cloud, fx.offset, dx, 3)
+            if not dx.isnative and dx.newbyteorder("=") != np.dtype(dtype):
+                view = view.astype(dx.newbyteorder("="))  # swap apart from the cast: 2x faster
+            return view.astype(dtype).reshape(n, 3)
+        out = np.zeros((cloud.height, cloud.width, 3), dtype=dtype)
+        for i, (f, dt) in enumerate(((fx, dx), (fy, dy), (fz, dz))):
+            out[:, :, i] = _view(cloud, f.offset, dt, 1)[:, :, 0]
     return out.reshape(n, 3)
 
 
@@ -364,7 +371,7 @@ def _check_points(points: NDArray[Any]) -> NDArray[np.float32]:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3); got {pts.shape}")
-    return np.ascontiguousarray(pts, dtype=np.float32)
+    return np.ascontiguousarray(pts, dtype="<f4")  # explicit little-endian, as the cloud says
 
 
 _XYZ_FIELDS = (
@@ -389,8 +396,6 @@ def encode_xyz(points: NDArray[Any], *, frame_id: str, stamp_ns: int) -> PointCl
     pts = _check_points(points)
     n = pts.shape[0]
     data = pts.view(np.uint8).reshape(-1)
-    if data.dtype.byteorder == ">":  # pragma: no cover - big-endian hosts only
-        data = pts.astype("<f4").view(np.uint8).reshape(-1)
     return PointCloud2(
         frame_id=frame_id,
         stamp_ns=int(stamp_ns),
@@ -403,9 +408,6 @@ def encode_xyz(points: NDArray[Any], *, frame_id: str, stamp_ns: int) -> PointCl
         data=data,
         is_dense=bool(np.isfinite(pts).all()),
     )
-
-
-_XYZRGB_DTYPE = np.dtype({"names": ["xyz", "rgb"], "formats": [("<f4", (3,)), "<u4"]})
 
 
 def encode_xyzrgb(
@@ -432,10 +434,10 @@ def encode_xyzrgb(
     if colours.dtype != np.uint8:
         raise ValueError(f"rgb must be uint8; got {colours.dtype}")
     n = pts.shape[0]
-    records = np.zeros(n, dtype=_XYZRGB_DTYPE)
-    records["xyz"] = pts
+    records = np.zeros((n, 4), dtype="<f4")  # x, y, z, then rgb whose bits are 0x00RRGGBB
+    records[:, :3] = pts
     c = colours.astype(np.uint32)
-    records["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    records.view("<u4")[:, 3] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
     fields = (*_XYZ_FIELDS, PointField("rgb", 12, FLOAT32))
     return PointCloud2(
         frame_id=frame_id,
@@ -467,7 +469,18 @@ _RAMP_RGB = np.array(
     ],
     dtype=np.float64,
 )
-_RAMP_POS = np.linspace(0.0, 1.0, len(_RAMP_RGB))
+_RAMP_LUT = np.stack(
+    [
+        np.rint(np.interp(np.linspace(0.0, 1.0, 256), np.linspace(0.0, 1.0, 9), _RAMP_RGB[:, c]))
+        for c in range(3)
+    ],
+    axis=1,
+).astype(np.uint8)
+"""(256, 3) uint8: the ramp sampled at 256 even steps."""
+_RAMP_LUT_PACKED = np.concatenate([_RAMP_LUT, np.zeros((256, 1), np.uint8)], axis=1).view(
+    np.uint32
+)[:, 0]
+"""(256,) the same colours as 4-byte words (r, g, b, 0 in memory order) for one fast gather."""
 
 
 def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
@@ -478,19 +491,20 @@ def height_colors(z: NDArray[Any]) -> NDArray[np.uint8]:
             height is equal, all points get the middle colour.
 
     Returns:
-        (N, 3) uint8 ``r, g, b``.
+        (N, 3) uint8 ``r, g, b`` (256 levels along the ramp).
     """
     heights = np.asarray(z, dtype=np.float64).reshape(-1)
+    n = heights.shape[0]
     finite = np.isfinite(heights)
-    t = np.zeros(heights.shape[0], dtype=np.float64)
-    if finite.any():
-        lo = float(heights[finite].min())
-        hi = float(heights[finite].max())
-        if hi > lo:
-            t[finite] = (heights[finite] - lo) / (hi - lo)
+    all_finite = bool(finite.all())
+    good = heights if all_finite else heights[finite]
+    level = np.zeros(n, dtype=np.float64)
+    if good.size:
+        lo, hi = float(good.min()), float(good.max())
+        scaled = (good - lo) * (255.0 / (hi - lo)) + 0.5 if hi > lo else np.full(good.size, 128.0)
+        if all_finite:
+            level = scaled
         else:
-            t[finite] = 0.5
-    out = np.zeros((heights.shape[0], 3), dtype=np.uint8)
-    for channel in range(3):
-        out[:, channel] = np.rint(np.interp(t, _RAMP_POS, _RAMP_RGB[:, channel]))
-    return out
+            level[finite] = scaled
+    rgb0 = np.take(_RAMP_LUT_PACKED, level.astype(np.intp))
+    return np.ascontiguousarray(rgb0.view(np.uint8).reshape(n, 4)[:, :3])

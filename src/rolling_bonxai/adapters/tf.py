@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -190,16 +191,20 @@ class Transform:
                 f"translation must have 3 values and rotation_xyzw 4; got {t.shape[0]} and "
                 f"{q.shape[0]}"
             )
-        if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        tx, ty, tz = t.tolist()
+        qx, qy, qz, qw = q.tolist()
+        norm = math.hypot(qx, qy, qz, qw)
+        if not math.isfinite(tx + ty + tz + norm):  # any NaN or inf makes the sum non-finite
             raise TfError(
                 f"transform has non-finite values: translation {t.tolist()}, "
                 f"rotation_xyzw {q.tolist()}"
             )
-        norm = float(np.linalg.norm(q))
         if norm < 1e-12:
             raise TfError(f"rotation_xyzw {q.tolist()} has zero length; it is not a rotation")
         object.__setattr__(self, "translation", _readonly(t))
-        object.__setattr__(self, "rotation_xyzw", _readonly(q / norm))
+        if norm != 1.0:
+            q /= norm
+        object.__setattr__(self, "rotation_xyzw", _readonly(q))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Transform):
@@ -220,7 +225,7 @@ class Transform:
     @staticmethod
     def identity() -> Transform:
         """The identity transform."""
-        return Transform(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+        return _trusted(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
 
     @staticmethod
     def from_xyz_xyzw(
@@ -253,7 +258,8 @@ class Transform:
     def compose(self, other: Transform) -> Transform:
         """``self ∘ other``: with ``self = a_from_b`` and ``other = b_from_c``, ``a_from_c``."""
         t = self.translation + _quat_matrix(self.rotation_xyzw) @ other.translation
-        return Transform(t, _quat_mul(self.rotation_xyzw, other.rotation_xyzw))
+        q = _quat_mul(self.rotation_xyzw, other.rotation_xyzw)
+        return _trusted(t, q / math.sqrt(float(q @ q)))
 
     def __matmul__(self, other: Transform) -> Transform:
         return self.compose(other)
@@ -262,7 +268,7 @@ class Transform:
         """``child_from_parent``."""
         qx, qy, qz, qw = self.rotation_xyzw
         q_inv = np.array([-qx, -qy, -qz, qw])
-        return Transform(-(_quat_matrix(q_inv) @ self.translation), q_inv)
+        return _trusted(-(_quat_matrix(q_inv) @ self.translation), q_inv)
 
     def apply(self, points: NDArray[Any]) -> FloatArray:
         """Map (N, 3) points from the child frame into the parent frame (float64, metres)."""
@@ -270,6 +276,24 @@ class Transform:
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3); got {p.shape}")
         return p @ _quat_matrix(self.rotation_xyzw).T + self.translation
+
+
+def _trusted(translation: FloatArray, rotation_xyzw: FloatArray) -> Transform:
+    """A Transform from arrays already checked: fresh float64 (3,) and unit (4,) arrays."""
+    out = object.__new__(Transform)
+    object.__setattr__(out, "translation", _readonly(translation))
+    object.__setattr__(out, "rotation_xyzw", _readonly(rotation_xyzw))
+    return out
+
+
+def _chain(edges: list[Transform]) -> Transform:
+    """``edges[-1] ∘ ... ∘ edges[0]``; the identity for no edges."""
+    if not edges:
+        return Transform.identity()
+    out = edges[0]
+    for edge in edges[1:]:
+        out = edge.compose(out)
+    return out
 
 
 class _History:
@@ -352,7 +376,7 @@ class _History:
         i = self.start + int(np.searchsorted(live, stamp_ns))
         s1 = int(self.stamps[i])
         if s1 == stamp_ns:
-            return self.trans[i], self.quats[i]
+            return self.trans[i].copy(), self.quats[i].copy()
         s0 = int(self.stamps[i - 1])
         w = (stamp_ns - s0) / (s1 - s0)
         t = self.trans[i - 1] + w * (self.trans[i] - self.trans[i - 1])
@@ -377,6 +401,9 @@ def _format_ns(stamp_ns: int) -> str:
 class TfBuffer:
     """Static and dynamic transforms between named frames, with tf2 lookup semantics.
 
+    Thread-safe: one lock guards the tree, so TF callbacks and lookups may run on
+    different threads.
+
     Args:
         cache_time_s: Dynamic samples older than the edge's newest sample minus this are
             pruned (tf2's cache time). Samples that arrive already older than that are
@@ -384,7 +411,7 @@ class TfBuffer:
 
     Example:
         >>> buf = TfBuffer()
-        >>> buf.set_transform("map", "base", 10, Transform([1, 0, 0], [0, 0, 0, 1]))
+        >>> buf.set_transform("map", "base", 10, Transform.from_xyz_xyzw([1, 0, 0]))
         >>> buf.lookup_transform("map", "base", 10).translation.tolist()
         [1.0, 0.0, 0.0]
     """
@@ -397,6 +424,8 @@ class TfBuffer:
         self._cache_ns = int(cache_time_s * _NS_PER_S)
         self._edges: dict[str, _Edge] = {}  # child -> edge to its parent
         self._frames: set[str] = set()
+        self._lock = threading.Lock()
+        self._warned: set[tuple[str, str, str]] = set()
         self.dropped_old = 0
         """Dynamic samples dropped because they were older than the cache window on arrival."""
         self.rejected = 0
@@ -435,6 +464,12 @@ class TfBuffer:
             )
         if parent == child:
             raise CycleError(f"transform from frame {parent!r} to itself refused")
+        with self._lock:
+            self._store(parent, child, int(stamp_ns), transform, static)
+
+    def _store(
+        self, parent: str, child: str, stamp: int, transform: Transform, static: bool
+    ) -> None:
         edge = self._edges.get(child)
         if edge is None:
             self._check_no_cycle(parent, child)
@@ -457,7 +492,6 @@ class TfBuffer:
             return
         history = edge.history
         assert history is not None
-        stamp = int(stamp_ns)
         if len(history) and stamp < history.newest_ns - self._cache_ns:
             self.dropped_old += 1
             if self.dropped_old == 1:
@@ -495,7 +529,7 @@ class TfBuffer:
         ``.child_frame_id``, ``.transform.translation.x/y/z`` and
         ``.transform.rotation.x/y/z/w``, as rosbags and DDS IDL bindings give them.
         Transforms that cannot be stored (non-finite values, empty names, a cycle or second
-        parent) are skipped, counted in :attr:`rejected` and logged once each kind.
+        parent) are skipped, counted in :attr:`rejected` and logged once per kind and edge.
 
         Returns:
             The number of transforms stored (dropped old samples count as stored).
@@ -519,9 +553,16 @@ class TfBuffer:
                 )
             except (TfError, ValueError) as err:
                 self.rejected += 1
-                log.warning(
-                    "skipping transform %r -> %r: %s", ts.header.frame_id, ts.child_frame_id, err
-                )
+                key = (type(err).__name__, str(ts.header.frame_id), str(ts.child_frame_id))
+                if key not in self._warned and len(self._warned) < 1000:
+                    self._warned.add(key)
+                    log.warning(
+                        "skipping transform %r -> %r: %s (further ones like it are only counted "
+                        "in TfBuffer.rejected)",
+                        ts.header.frame_id,
+                        ts.child_frame_id,
+                        err,
+                    )
                 continue
             stored += 1
         return stored
@@ -530,19 +571,46 @@ class TfBuffer:
 
     def frames(self) -> list[str]:
         """Every frame seen, sorted."""
-        return sorted(self._frames)
+        with self._lock:
+            return sorted(self._frames)
+
+    def clear(self) -> None:
+        """Forget every frame and transform (the counters are kept)."""
+        with self._lock:
+            self._edges.clear()
+            self._frames.clear()
+
+    def describe(self) -> str:
+        """The tree as text, one edge per line (``parent -> child: static`` or the span held).
+
+        For error messages and logs, like tf2's ``allFramesAsString``.
+        """
+        with self._lock:
+            lines = []
+            for child, edge in sorted(self._edges.items(), key=lambda kv: (kv[1].parent, kv[0])):
+                h = edge.history
+                if h is None:
+                    lines.append(f"{edge.parent} -> {child}: static")
+                else:
+                    lines.append(
+                        f"{edge.parent} -> {child}: {len(h)} samples from "
+                        f"{h.oldest_ns / _NS_PER_S:.3f} s to {h.newest_ns / _NS_PER_S:.3f} s"
+                    )
+            return "\n".join(lines)
 
     def sample_count(self) -> int:
         """Dynamic samples held over all edges (bounded by the cache window)."""
-        return sum(len(e.history) for e in self._edges.values() if e.history is not None)
+        with self._lock:
+            return sum(len(e.history) for e in self._edges.values() if e.history is not None)
 
     def capacity(self) -> int:
         """Dynamic sample slots allocated over all edges (at most about twice the count)."""
-        return sum(e.history.capacity for e in self._edges.values() if e.history is not None)
+        with self._lock:
+            return sum(e.history.capacity for e in self._edges.values() if e.history is not None)
 
     def _check_frame(self, frame: str, role: str) -> None:
         if frame not in self._frames:
-            known = self.frames()
+            known = sorted(self._frames)
             listed = ", ".join(repr(f) for f in known[:20]) + (" ..." if len(known) > 20 else "")
             raise LookupError_(
                 f"{role} frame {frame!r} does not exist in the TF buffer; known frames: "
@@ -588,8 +656,9 @@ class TfBuffer:
         target, source = _strip(target), _strip(source)
         if target == source:
             return 0
-        up, down = self._chains(target, source)
-        return self._latest_common_ns(up + down)
+        with self._lock:
+            up, down = self._chains(target, source)
+            return self._latest_common_ns(up + down)
 
     def _edge_at(self, child: str, stamp_ns: int) -> Transform:
         edge = self._edges[child]
@@ -610,7 +679,7 @@ class TfBuffer:
                 oldest_ns=h.oldest_ns,
                 newest_ns=h.newest_ns,
             )
-        return Transform(sample[0], sample[1])
+        return _trusted(sample[0], sample[1])
 
     def lookup_transform(self, target: str, source: str, stamp_ns: int) -> Transform:
         """``target_from_source`` at ``stamp_ns`` (0: the latest common time).
@@ -625,17 +694,18 @@ class TfBuffer:
         target, source = _strip(target), _strip(source)
         if target == source:
             return Transform.identity()
-        up, down = self._chains(target, source)
-        stamp = int(stamp_ns)
-        if stamp == 0:
-            stamp = self._latest_common_ns(up + down)
-        ancestor_from_source = Transform.identity()
-        for child in up:  # source, its parent, ... up to below the common ancestor
-            ancestor_from_source = self._edge_at(child, stamp).compose(ancestor_from_source)
-        ancestor_from_target = Transform.identity()
-        for child in down:
-            ancestor_from_target = self._edge_at(child, stamp).compose(ancestor_from_target)
-        return ancestor_from_target.inverse().compose(ancestor_from_source)
+        with self._lock:
+            up, down = self._chains(target, source)
+            stamp = int(stamp_ns)
+            if stamp == 0:
+                stamp = self._latest_common_ns(up + down)
+            up_edges = [self._edge_at(child, stamp) for child in up]
+            down_edges = [self._edge_at(child, stamp) for child in down]
+        # edges run from the frame's own edge up to just below the common ancestor
+        ancestor_from_source = _chain(up_edges)
+        if not down_edges:
+            return ancestor_from_source
+        return _chain(down_edges).inverse().compose(ancestor_from_source)
 
     def can_transform(self, target: str, source: str, stamp_ns: int) -> bool:
         """Whether :meth:`lookup_transform` would succeed."""

@@ -1,6 +1,12 @@
+import ctypes
+import ctypes.util
+import math
+
+import numpy as np
 import pytest
 
 from rolling_bonxai.grid import OccupancyOptions, logodds, probability
+from rolling_bonxai.grid.logodds import libm_in_use
 
 # C §2.1 reference values, measured on the C++ original.
 REFERENCE = {
@@ -58,3 +64,67 @@ def test_options_convert_once_to_the_original_defaults() -> None:
 def test_options_reject_nonsense(kwargs: dict[str, float], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         OccupancyOptions(**kwargs)
+
+
+# --- bit-exact with glibc (issue 7 item 7) -----------------------------------------------------
+
+_LIBM = ctypes.CDLL(ctypes.util.find_library("m"))
+_C_LOGF = _LIBM.logf
+_C_LOGF.restype = ctypes.c_float
+_C_LOGF.argtypes = [ctypes.c_float]
+_C_EXPF = _LIBM.expf
+_C_EXPF.restype = ctypes.c_float
+_C_EXPF.argtypes = [ctypes.c_float]
+
+
+def _c_logodds(p: float) -> int:
+    """The C++ ``logods`` written out with the C library's ``logf`` called directly."""
+    p32 = np.float32(p)
+    ratio = np.float32(p32 / (np.float32(1.0) - p32))
+    return int(1e6 * float(_C_LOGF(float(ratio))))
+
+
+def _c_probability(l: int) -> float:  # noqa: E741
+    x = np.float32(np.float32(l) * np.float32(1e-6))
+    e = np.float32(_C_EXPF(float(x)))
+    return float(np.float32(1.0) - np.float32(1.0) / (np.float32(1.0) + e))
+
+
+def _random_probabilities() -> list[float]:
+    rng = np.random.default_rng(20260707)
+    return [float(p) for p in rng.uniform(1e-6, 1.0 - 1e-6, 10_000)]
+
+
+def test_the_c_library_is_in_use_here() -> None:
+    assert libm_in_use()
+
+
+@pytest.mark.parametrize("p", sorted(REFERENCE))
+def test_logodds_equal_logf_for_the_reference_probabilities(p: float) -> None:
+    assert logodds(p) == _c_logodds(p) == REFERENCE[p]
+
+
+def test_logodds_equal_logf_for_10k_random_probabilities() -> None:
+    probabilities = _random_probabilities()
+    mismatches = [p for p in probabilities if logodds(p) != _c_logodds(p)]
+    assert mismatches == []
+
+
+def test_the_random_sample_holds_probabilities_where_a_python_log_differs() -> None:
+    """The sample is a real test: rounding ``math.log`` to float32 gets some of them wrong."""
+
+    def python_logodds(p: float) -> int:
+        p32 = np.float32(p)
+        ratio = np.float32(p32 / (np.float32(1.0) - p32))
+        return int(1e6 * float(np.float32(math.log(float(ratio)))))
+
+    differing = [p for p in _random_probabilities() if python_logodds(p) != _c_logodds(p)]
+    assert differing
+    assert all(logodds(p) == _c_logodds(p) for p in differing)
+
+
+def test_probability_equals_expf() -> None:
+    rng = np.random.default_rng(7)
+    values = [int(v) for v in rng.integers(-5_000_000, 5_000_000, 10_000)]
+    values += [0, 28, -405465, 847297, 3476099, 2**31 - 1, -(2**31)]
+    assert [probability(v) for v in values] == [_c_probability(v) for v in values]

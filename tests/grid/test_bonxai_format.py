@@ -134,7 +134,7 @@ def test_header_format(res: float, text: str) -> None:
     assert format_header(res) == expected
 
 
-@pytest.mark.parametrize("res", [0.0, -0.1, float("nan"), float("inf"), 1e-7])
+@pytest.mark.parametrize("res", [0.0, -0.1, float("nan"), float("inf"), 1e-7, 5e-5, 2e4])
 def test_header_rejects_bad_resolution(res: float) -> None:
     with pytest.raises(ValueError, match="resolution"):
         format_header(res)
@@ -247,12 +247,24 @@ def test_truncation_message_names_offset_and_need() -> None:
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcX,2,3>(0.100000)\n", "cell type"),
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,3,3>(0.100000)\n", "inner bits 3"),
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,4>(0.100000)\n", "leaf bits 4"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,x,3>(0.100000)\n", "not an integer"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.000000)\n", "finite and > 0"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(-0.10000)\n", "finite and > 0"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(nan)\n", "finite and > 0"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(inf)\n", "finite and > 0"),
-        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.1x0000)\n", "not a number"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,x,3>(0.100000)\n", "not a decimal integer"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,+2,3>(0.100000)\n", "not a decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,0_2,3>(0.100000)\n", "not a decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(1_0)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(1e-320)\n", "outside [0.0001"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.000010)\n", "outside [0.0001"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(1e5)\n", "outside [0.0001"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>( 0.1)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0x1p-3)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.000000)\n", "outside [0.0001"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(-0.10000)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(nan)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(inf)\n", "not a plain decimal"),
+        (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.1x0000)\n", "not a plain decimal"),
+        (
+            b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(" + b"9" * 300 + b")\n",
+            "no header line",
+        ),
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>[0.100000]\n", "malformed"),
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.100000)x\n", "after the resol"),
         (b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc\xff,2,3>(0.1)\n", "not ASCII"),

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass
 from typing import Final
 
@@ -35,6 +36,9 @@ __all__ = [
     "CELL_TYPE_NAME",
     "INNER_BITS",
     "LEAF_BITS",
+    "MAX_HEADER_BYTES",
+    "MAX_RESOLUTION_M",
+    "MIN_RESOLUTION_M",
     "DecodedCells",
     "decode_cells",
     "encode_cells",
@@ -51,7 +55,18 @@ LEAF_BITS: Final = 3
 CELL_DTYPE: Final = np.dtype([("update_id", "<i4"), ("logodds", "<i4")])
 """One serialized ``CellOcc``: 8 bytes, ``int32 update_id`` then ``int32 logodds``, LE."""
 
+MIN_RESOLUTION_M: Final = 1e-4
+"""Smallest voxel edge a header may declare (and a parameter file may ask for), metres."""
+MAX_RESOLUTION_M: Final = 1e4
+"""Largest voxel edge a header may declare, metres."""
+MAX_HEADER_BYTES: Final = 256
+"""A header line longer than this (newline included) is refused before it is parsed."""
+
 _PREFIX: Final = b"Bonxai::VoxelGrid<"
+_BITS_RE: Final = re.compile(r"[0-9]{1,3}")
+_DECIMAL_RE: Final = re.compile(
+    r"(?:[0-9]{1,20}(?:\.[0-9]{0,20})?|\.[0-9]{1,20})(?:[eE][-+]?[0-9]{1,3})?"
+)
 _ROOT_BITS: Final = INNER_BITS + LEAF_BITS  # 5: a root block spans 32 voxels per axis
 _ROOT_ALIGN_MASK: Final = (1 << _ROOT_BITS) - 1
 _INNER_MASK: Final = (1 << INNER_BITS) - 1
@@ -92,24 +107,22 @@ def format_header(resolution: float) -> bytes:
     r"""Build the ASCII header line exactly as C++ ``sprintf("%lf")`` writes it.
 
     Args:
-        resolution: Voxel edge length in metres; finite and positive, and not rounding to
-            ``0.000000`` at six decimals (such a file could not be read back).
+        resolution: Voxel edge length in metres, in [``MIN_RESOLUTION_M``,
+            ``MAX_RESOLUTION_M``] (what :func:`decode_cells` accepts back).
 
     Returns:
         e.g. ``b"Bonxai::VoxelGrid<Bonxai::Occupancy::CellOcc,2,3>(0.100000)\n"``.
 
     Raises:
-        ValueError: If the resolution is not finite, not positive, or prints as zero.
+        ValueError: If the resolution is not finite or outside that range.
     """
     res = float(resolution)
-    if not math.isfinite(res) or res <= 0.0:
-        raise ValueError(f"resolution must be finite and > 0, got {resolution!r}")
-    text = "%f" % res  # noqa: UP031 - printf %lf semantics are the point
-    if float(text) <= 0.0:
+    if not math.isfinite(res) or not MIN_RESOLUTION_M <= res <= MAX_RESOLUTION_M:
         raise ValueError(
-            f"resolution {resolution!r} prints as {text} with six decimals (C++ %lf); "
-            "the file could not be read back: use a resolution >= 0.0000005"
+            f"resolution must be finite and in [{MIN_RESOLUTION_M}, {MAX_RESOLUTION_M}] m, "
+            f"got {resolution!r}"
         )
+    text = "%f" % res  # noqa: UP031 - printf %lf semantics are the point
     return f"Bonxai::VoxelGrid<{CELL_TYPE_NAME},{INNER_BITS},{LEAF_BITS}>({text})\n".encode("ascii")
 
 
@@ -238,7 +251,12 @@ def _fail(source: str, offset: int, message: str) -> ChunkFormatError:
 
 
 def _parse_header(line: bytes, source: str) -> tuple[float, int, int]:
-    """Parse the header line (without its newline) like C++ ``GetHeaderInfo``, but strictly."""
+    """Parse the header line (without its newline) like C++ ``GetHeaderInfo``, but strictly.
+
+    Bit counts must be plain decimal digits and the resolution a plain decimal number
+    (digits, one optional point, an optional exponent: no sign, ``_``, ``inf`` or spaces)
+    in [``MIN_RESOLUTION_M``, ``MAX_RESOLUTION_M``]; refused text is quoted truncated.
+    """
     if not line.startswith(_PREFIX):
         raise _fail(
             source, 0, f"not a Bonxai grid: header must start with {_PREFIX!r}, got {line[:40]!r}"
@@ -268,19 +286,27 @@ def _parse_header(line: bytes, source: str) -> tuple[float, int, int]:
         raise _fail(source, cp + 1, f"unexpected text after the resolution: {text[cp + 1 :]!r}")
     bits: list[int] = []
     for lo, hi, name, want in ((c1 + 1, c2, "inner", INNER_BITS), (c2 + 1, gt, "leaf", LEAF_BITS)):
-        try:
-            value = int(text[lo:hi].strip())
-        except ValueError as err:
-            raise _fail(source, lo, f"{name} bits {text[lo:hi]!r} is not an integer") from err
+        field_text = text[lo:hi]
+        if _BITS_RE.fullmatch(field_text) is None:
+            raise _fail(source, lo, f"{name} bits {field_text[:20]!r} is not a decimal integer")
+        value = int(field_text)
         if value != want:
             raise _fail(source, lo, f"{name} bits {value} unsupported: only {want} is supported")
         bits.append(value)
-    try:
-        resolution = float(text[op + 1 : cp].strip())
-    except ValueError as err:
-        raise _fail(source, op + 1, f"resolution {text[op + 1 : cp]!r} is not a number") from err
-    if not math.isfinite(resolution) or resolution <= 0.0:
-        raise _fail(source, op + 1, f"resolution {resolution!r} must be finite and > 0")
+    res_text = text[op + 1 : cp]
+    if _DECIMAL_RE.fullmatch(res_text) is None:
+        raise _fail(
+            source,
+            op + 1,
+            f"resolution {res_text[:40]!r} is not a plain decimal number (e.g. 0.050000)",
+        )
+    resolution = float(res_text)
+    if not MIN_RESOLUTION_M <= resolution <= MAX_RESOLUTION_M:
+        raise _fail(
+            source,
+            op + 1,
+            f"resolution {res_text[:40]} m is outside [{MIN_RESOLUTION_M}, {MAX_RESOLUTION_M}] m",
+        )
     return resolution, bits[0], bits[1]
 
 
@@ -302,8 +328,10 @@ def decode_cells(data: bytes | bytearray | memoryview, *, source: str = "<buffer
             a misaligned or repeated root key.
     """
     buf = bytes(data) if isinstance(data, memoryview) else data
-    nl = buf.find(b"\n")
+    nl = buf.find(b"\n", 0, MAX_HEADER_BYTES)
     if nl < 0:
+        if len(buf) >= MAX_HEADER_BYTES:
+            raise _fail(source, 0, f"no header line within the first {MAX_HEADER_BYTES} bytes")
         raise _fail(source, len(buf), "header line has no terminating newline")
     resolution, inner_bits, leaf_bits = _parse_header(bytes(buf[:nl]), source)
     size = len(buf)

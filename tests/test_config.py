@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rolling_bonxai.config import (
+    LIMITS,
     NODE_NAME,
     PARAMETER_KEYS,
     POLICY_NAMES,
@@ -224,8 +225,10 @@ def test_inline_copy_of_shipped_yaml_loads(tmp_path: Path) -> None:
 # --- validation -------------------------------------------------------------------------------
 
 BAD_VALUES: list[tuple[str, object, str]] = [
-    ("occupancy.resolution", 0.0, "> 0"),
-    ("occupancy.resolution", -0.05, "> 0"),
+    ("occupancy.resolution", 0.0, "[0.0001, 10000]"),
+    ("occupancy.resolution", -0.05, "[0.0001, 10000]"),
+    ("occupancy.resolution", 1e-5, "[0.0001, 10000]"),
+    ("occupancy.occupancy_min_z", -1e8, "[-1e+07, 1e+07]"),
     ("occupancy.resolution", math.inf, "finite"),
     ("occupancy.resolution", math.nan, "NaN"),
     ("occupancy.occupancy_threshold", 0.0, "(0, 1)"),
@@ -234,8 +237,9 @@ BAD_VALUES: list[tuple[str, object, str]] = [
     ("occupancy.occupancy_threshold", 0.99, "between"),
     ("occupancy.occupancy_min_z", 200.0, "occupancy.occupancy_max_z"),
     ("occupancy.occupancy_max_z", -200.0, "occupancy.occupancy_max_z"),
-    ("sensor_model.max_range", 0.0, "> 0"),
-    ("sensor_model.max_range", -1, "> 0"),
+    ("sensor_model.max_range", 0.0, "(0, 10000]"),
+    ("sensor_model.max_range", -1, "(0, 10000]"),
+    ("sensor_model.max_range", 1e5, "(0, 10000]"),
     ("sensor_model.max_range", math.inf, "finite"),
     ("sensor_model.hit", 1.0, "(0, 1)"),
     ("sensor_model.hit", 1.5, "(0, 1)"),
@@ -250,8 +254,10 @@ BAD_VALUES: list[tuple[str, object, str]] = [
     ("sensor_model.min", 0.98, "sensor_model.max"),
     ("sensor_model.max", 1.0, "(0, 1)"),
     ("sensor_model.max", 0.1, "sensor_model.max"),
-    ("rolling.coordinate_system.chunk_size", 0.0, "> 0"),
-    ("rolling.coordinate_system.chunk_size", -2.0, "> 0"),
+    ("rolling.coordinate_system.chunk_size", 0.0, "(0, 10000]"),
+    ("rolling.coordinate_system.chunk_size", -2.0, "(0, 10000]"),
+    ("rolling.coordinate_system.chunk_size", 9.3e18, "(0, 10000]"),
+    ("rolling.coordinate_system.chunk_size", 100.0, "more than the 1290 allowed"),
     ("rolling.coordinate_system.chunk_size", math.inf, "finite"),
     ("rolling.coordinate_system.chunk_size", 2.01, "occupancy.resolution"),
     ("rolling.coordinate_system.chunk_size", 0.01, "0.05"),
@@ -262,16 +268,25 @@ BAD_VALUES: list[tuple[str, object, str]] = [
     ("rolling.loading_policy.name", "Neighbourhood", "'planar'"),
     ("rolling.loading_policy.name", "heading", "'neighbourhood', 'neighborhood', 'planar'"),
     ("rolling.loading_policy.name", "", "'temporal'"),
-    ("rolling.loading_policy.neighborhood.radius", -1, ">= 0"),
-    ("rolling.loading_policy.planar.radius", -2, ">= 0"),
+    ("rolling.loading_policy.neighborhood.radius", -1, "[0, 16]"),
+    ("rolling.loading_policy.neighborhood.radius", 1000, "[0, 16]"),
+    ("rolling.loading_policy.neighborhood.radius", 17, "exhaust memory"),
+    ("rolling.loading_policy.planar.radius", -2, "[0, 16]"),
+    ("rolling.loading_policy.planar.radius", 90, "[0, 16]"),
+    ("rolling.loading_policy.planar.z_max", 40, "at most 32"),
+    ("rolling.loading_policy.planar.z_min", -(10**7), "[-1000000, 1000000]"),
     ("rolling.loading_policy.planar.z_min", 3, "rolling.loading_policy.planar.z_max"),
-    ("rolling.loading_policy.temporal.radius", -1, ">= 0"),
+    ("rolling.loading_policy.temporal.radius", -1, "[0, 16]"),
+    ("rolling.loading_policy.temporal.radius", 10**30, "[0, 16]"),
     ("rolling.loading_policy.temporal.age_weightage", -0.1, "[0.0, 1.0]"),
     ("rolling.loading_policy.temporal.age_weightage", 1.01, "[0.0, 1.0]"),
-    ("rolling.loading_policy.temporal.max_age_s", 0, ">= 1"),
-    ("rolling.loading_policy.temporal.max_age_s", -300, ">= 1"),
-    ("rolling.asyncio.num_load_threads", 0, ">= 1"),
-    ("rolling.asyncio.num_save_threads", 0, ">= 1"),
+    ("rolling.loading_policy.temporal.max_age_s", 0, "[1, 1000000000]"),
+    ("rolling.loading_policy.temporal.max_age_s", -300, "[1, 1000000000]"),
+    ("rolling.loading_policy.temporal.max_age_s", 10**10, "[1, 1000000000]"),
+    ("rolling.asyncio.num_load_threads", 0, "[1, 64]"),
+    ("rolling.asyncio.num_load_threads", 65, "[1, 64]"),
+    ("rolling.asyncio.num_save_threads", 0, "[1, 64]"),
+    ("rolling.asyncio.num_save_threads", 1000, "[1, 64]"),
     ("server.cleanup_interval_sec", 0.0, "> 0"),
     ("stats.publish_rate", 0.0, "> 0"),
     ("stats.publish_rate", -3.0, "> 0"),
@@ -657,8 +672,11 @@ def _valid_params(draw: st.DrawFn) -> RollingParams:
     n = draw(st.integers(min_value=1, max_value=400))
     z = sorted([draw(_FINITE | st.just(math.inf)), draw(_FINITE | st.just(-math.inf))])
     use_relative = draw(st.booleans())
-    lo = 0 if use_relative else -50
-    z_chunks = sorted([draw(st.integers(lo, 50)), draw(st.integers(lo, 50))])
+    if use_relative:
+        z_chunks = [draw(st.integers(0, 16)), draw(st.integers(0, 16))]
+    else:
+        z_low = draw(st.integers(-50, 50))
+        z_chunks = [z_low, z_low + draw(st.integers(0, 32))]
     enable_io = draw(st.booleans())
     folder = draw(_TEXT) if enable_io else draw(st.just("") | _TEXT)
     flat: dict[str, object] = {
@@ -709,3 +727,112 @@ def test_dump_load_round_trip_property(
     assert loaded == params
     _assert_same_types(loaded.flat_items(), params.flat_items())
     assert params.with_overrides(**params.flat_items()) == params
+
+
+# --- hostile and surprising files (issue 7 item 5) ---------------------------------------------
+
+
+def _node(body: str) -> str:
+    indented = "\n".join(f"    {line}" for line in body.splitlines())
+    return f"{NODE_NAME}:\n  ros__parameters:\n{indented}\n"
+
+
+@pytest.mark.parametrize(
+    ("body", "key", "shown"),
+    [
+        ("rolling:\n  loading_policy:\n    neighborhood:\n      radius: 1:30", "radius", "'1:30'"),
+        ("rolling:\n  asyncio:\n    num_load_threads: 0o3", "num_load_threads", "'0o3'"),
+        ("rolling:\n  asyncio:\n    num_load_threads: 0x3", "num_load_threads", "'0x3'"),
+        ("rolling:\n  asyncio:\n    num_load_threads: 1_0", "num_load_threads", "'1_0'"),
+        ("rolling:\n  asyncio:\n    num_load_threads: 010", "num_load_threads", "'010'"),
+        ("occupancy:\n  resolution: 1:30.5", "occupancy.resolution", "'1:30.5'"),
+        ("occupancy:\n  resolution: 0_0.05", "occupancy.resolution", "'0_0.05'"),
+        ("occupancy:\n  resolution: 2001-12-14", "occupancy.resolution", "'2001-12-14'"),
+    ],
+)
+def test_yaml_1_1_number_forms_are_refused_for_numeric_keys(
+    tmp_path: Path, body: str, key: str, shown: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_params(_write(tmp_path, _node(body)))
+    message = str(info.value)
+    assert key in message and shown in message
+    assert "plain decimal number" in message
+
+
+def test_sexagesimal_radius_is_not_read_as_90(tmp_path: Path) -> None:
+    """Today's main reads ``radius: 1:30`` as 90 and then exhausts memory."""
+    body = "rolling:\n  loading_policy:\n    neighborhood:\n      radius: 1:30"
+    with pytest.raises(ConfigError, match=r"rolling\.loading_policy\.neighborhood\.radius"):
+        load_params(_write(tmp_path, _node(body)))
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        (_node("frame_id: &a map\ntopic_in: *a"), "anchors"),
+        (_node("occupancy: !!map {resolution: 0.1}"), "explicit tags"),
+        (_node("sensor_model:\n  max_range: !!float 10"), "explicit tags"),
+        (_node("stats:\n  publish_rate: 3.0\n  publish_rate: 4.0"), "given twice"),
+        (_node("frame_id: " + "[" * 200 + "]" * 200), "nested deeper than 12"),
+        (_node("frame_id: [" + ", ".join(["1"] * 5000) + "]"), "more than 4000 values"),
+        ("# " + "x" * (70 * 1024), "more than the 65536 allowed"),
+        (b"\xff\xfe".decode("latin-1"), "rolling_bonxai_server_node"),
+    ],
+)
+def test_hostile_files_get_a_config_error(tmp_path: Path, text: str, fragment: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_params(_write(tmp_path, text))
+    assert fragment in str(info.value)
+    assert str(tmp_path) in str(info.value)
+
+
+def test_alias_bomb_is_refused_at_the_first_alias(tmp_path: Path) -> None:
+    lines = ['a0: &a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 10)]
+    with pytest.raises(ConfigError, match="anchors"):
+        load_params(_write(tmp_path, "\n".join(lines)))
+
+
+def test_merge_keys_are_plain_keys(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown parameter '<<'"):
+        load_params(_write(tmp_path, _node("<<: {frame_id: odom}")))
+
+
+def test_huge_values_are_not_echoed(tmp_path: Path) -> None:
+    huge = "x" * 30_000
+    with pytest.raises(ConfigError) as info:
+        load_params(_write(tmp_path, _node(f"occupancy:\n  resolution: {huge}")))
+    assert len(str(info.value)) < 600
+    assert "xxx..." in str(info.value)
+    with pytest.raises(ConfigError) as info:
+        params_from_dict({"occupancy.resolution": list(range(10_000))})
+    assert len(str(info.value)) < 300
+
+
+def test_numbers_beyond_the_ranges_are_refused_not_overflowed() -> None:
+    with pytest.raises(ConfigError, match=r"chunk_size = 9\.3e\+18 is invalid"):
+        params_from_dict({"rolling.coordinate_system.chunk_size": 9.3e18})
+    with pytest.raises(ConfigError, match=r"<int of \d+ bits>"):
+        params_from_dict({"rolling.loading_policy.neighborhood.radius": 10**400})
+
+
+def test_limits_table_matches_the_checks() -> None:
+    companions: dict[str, dict[str, object]] = {
+        "occupancy.resolution": {"rolling.coordinate_system.chunk_size": 1e4},
+        "rolling.coordinate_system.chunk_size": {"occupancy.resolution": 10.0},
+    }
+    for key, (_, high) in LIMITS.items():
+        extra = companions.get(key, {})
+        inside = RollingParams().with_overrides(**{key: high, **extra})
+        assert inside.flat_items()[key] == high
+        too_big = high * 2 if isinstance(high, int) else high * 1.5
+        with pytest.raises(ConfigError, match=re.escape(f"{key} = ")):
+            RollingParams().with_overrides(**{key: too_big, **extra})
+
+
+def test_dump_quotes_strings_that_look_like_numbers(tmp_path: Path) -> None:
+    params = RollingParams().with_overrides(frame_id="1e3", topic_in="012")
+    path = tmp_path / "p.yaml"
+    path.write_text(dump_params(params), encoding="utf-8")
+    assert load_params(path) == params

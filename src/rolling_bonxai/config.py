@@ -55,9 +55,14 @@ Value rules (stricter than the original, which validated almost nothing, D20):
   n = chunk_size / resolution within 1e-6 of an integer ≥ 1 (SPEC A6); the error names both
   keys and the nearest valid chunk sizes.
 * ``hysteresis_ratio`` in [0.01, 1.0] (the original clamped silently; we reject).
-* Radii are ints ≥ 0; with ``use_relative`` the planar ``z_min``/``z_max`` are ≥ 0, without it
-  ``z_min`` ≤ ``z_max``; ``age_weightage`` in [0, 1]; ``max_age_s`` an int > 0.
-* Thread counts ≥ 1; ``publish_rate`` and ``cleanup_interval_sec`` > 0;
+* Every parameter has a range that fits memory and int32/int64 arithmetic (:data:`LIMITS`):
+  ``resolution`` in [1e-4, 1e4] m, ``chunk_size`` and ``max_range`` in (0, 1e4] m, and
+  n = chunk_size / resolution ≤ 1290 (n^3 voxels fit int32 indexing).
+* Radii are ints in [0, 16] (the window holds (2r+1)^3 chunks: 35,937 at r = 16); with
+  ``use_relative`` the planar ``z_min``/``z_max`` are in [0, 16], without it
+  ``z_min`` ≤ ``z_max``, both within ±1e6 and at most 32 apart; ``age_weightage`` in [0, 1];
+  ``max_age_s`` an int in [1, 1e9].
+* Thread counts in [1, 64]; ``publish_rate`` and ``cleanup_interval_sec`` > 0;
   ``occupancy_min_z`` ≤ ``occupancy_max_z``; ``frame_id`` and ``topic_in`` non-empty.
 * ``rolling.loading_policy.name`` is one of ``neighbourhood``, ``neighborhood`` (the shipped
   YAML's spelling), ``planar``, ``temporal`` (exact, case-sensitive).
@@ -73,7 +78,11 @@ Type rules (applied by the dataclasses themselves, so direct construction,
   errors, and a bool is never accepted as a number.
 * A string parameter accepts only a string; a quoted number such as ``"0.05"`` is not a number.
 
-File rules (:func:`load_params`): the top level holds one or more of the node keys
+File rules (:func:`load_params`): the file is read with the bounded YAML reader
+(``rolling_bonxai._safe_yaml``): at most 64 kB, 12 levels and 4000 values, no aliases, anchors,
+tags or repeated keys, and only plain decimal numbers are numbers (YAML 1.1's ``1:30``,
+``0o17``, ``0x1F``, ``1_000`` and dates stay strings, which a numeric parameter refuses). The
+top level holds one or more of the node keys
 ``rolling_bonxai_server_node`` (the launch file's name), ``rolling_bonxai_server`` (the
 standalone executable's name, D19) and ``/**``, optionally with a leading ``/``; each holds only
 ``ros__parameters``. When several are present they are merged like ROS 2 does: ``/**`` first,
@@ -95,11 +104,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar, get_type_hints
 
-import yaml
-
+from rolling_bonxai._safe_yaml import dump_yaml, load_bounded_yaml, short_repr
 from rolling_bonxai.errors import ConfigError
+from rolling_bonxai.grid.bonxai_format import MAX_RESOLUTION_M, MIN_RESOLUTION_M
 
 __all__ = [
+    "LIMITS",
     "NODE_KEYS",
     "NODE_NAME",
     "PARAMETER_KEYS",
@@ -138,6 +148,48 @@ POLICY_NAMES: tuple[str, ...] = ("neighbourhood", "neighborhood", "planar", "tem
 _CHUNK_TOLERANCE = 1e-6
 """How close chunk_size / resolution must be to an integer (SPEC A6)."""
 
+MAX_PARAMS_FILE_BYTES = 64 * 1024
+"""Larger parameter files are refused before parsing (the original's file is 1.5 kB)."""
+_MAX_PARAMS_DEPTH = 12  # node / ros__parameters / rolling / loading_policy / planar / radius
+_MAX_PARAMS_NODES = 4000
+
+MAX_RADIUS_CHUNKS = 16
+"""Largest loading-policy radius: the window is (2r+1)^3 = 35,937 chunks at r = 16, each
+evaluated by the policy at every transition and each a dictionary entry; r = 1000 would be
+8e9 chunks and exhaust memory."""
+MAX_Z_SPAN_CHUNKS = 2 * MAX_RADIUS_CHUNKS
+"""Largest planar z band (z_max - z_min, chunks), the same bound as a window's height."""
+MAX_CHUNK_Z = 1_000_000
+"""Largest absolute planar z_min / z_max (chunk index)."""
+MAX_VOXELS_PER_CHUNK_EDGE = 1290
+"""Largest n = chunk_size / resolution: n^3 = 2.15e9 voxels still fits int32 indexing."""
+MAX_CHUNK_SIZE_M = 1e4
+"""Largest chunk edge, metres."""
+MAX_RANGE_M = 1e4
+"""Largest sensor range, metres."""
+MAX_THREADS = 64
+"""Most load or save worker threads."""
+MAX_AGE_S = 10**9
+"""Largest temporal max_age_s (about 31 years; in ns it still fits int64)."""
+MAX_Z_M = 1e7
+"""Largest finite |occupancy_min_z| / |occupancy_max_z|, metres."""
+
+LIMITS: dict[str, tuple[float, float]] = {
+    "occupancy.resolution": (MIN_RESOLUTION_M, MAX_RESOLUTION_M),
+    "sensor_model.max_range": (0.0, MAX_RANGE_M),
+    "rolling.coordinate_system.chunk_size": (0.0, MAX_CHUNK_SIZE_M),
+    "rolling.loading_policy.neighborhood.radius": (0, MAX_RADIUS_CHUNKS),
+    "rolling.loading_policy.planar.radius": (0, MAX_RADIUS_CHUNKS),
+    "rolling.loading_policy.temporal.radius": (0, MAX_RADIUS_CHUNKS),
+    "rolling.loading_policy.temporal.max_age_s": (1, MAX_AGE_S),
+    "rolling.asyncio.num_load_threads": (1, MAX_THREADS),
+    "rolling.asyncio.num_save_threads": (1, MAX_THREADS),
+}
+"""Ranges of the bounded parameters, by dotted key (documentation and tests; the sections
+check them). Beyond these, n = chunk_size / resolution is at most
+``MAX_VOXELS_PER_CHUNK_EDGE`` and planar z values are bounded by ``MAX_CHUNK_Z`` and
+``MAX_Z_SPAN_CHUNKS``."""
+
 
 # --------------------------------------------------------------------------------------------
 # value checks
@@ -145,7 +197,7 @@ _CHUNK_TOLERANCE = 1e-6
 
 def _fail(key: str, value: object, allowed: str) -> ConfigError:
     """Build the standard error for a value out of range."""
-    return ConfigError(f"{key} = {value!r} is invalid: {allowed}")
+    return ConfigError(f"{key} = {short_repr(value)} is invalid: {allowed}")
 
 
 def _type_name(value: object) -> str:
@@ -174,8 +226,14 @@ def _coerce(key: str, value: object, expected: type) -> object:
     """
 
     def wrong(what: str) -> ConfigError:
+        hint = ""
+        if isinstance(value, str) and expected in (int, float):
+            hint = (
+                "; write a plain decimal number (YAML 1.1 forms such as 1:30, 0o17, 0x1F or "
+                "1_000 are not numbers here)"
+            )
         return ConfigError(
-            f"{key}: expected {what}, got {value!r} ({_type_name(value)})",
+            f"{key}: expected {what}, got {short_repr(value)} ({_type_name(value)}){hint}",
         )
 
     if expected is bool:
@@ -213,10 +271,17 @@ def _check_finite(key: str, value: float) -> None:
         raise _fail(key, value, "must be a finite number")
 
 
-def _check_positive(key: str, value: float, why: str = "") -> None:
+def _check_positive(key: str, value: float, why: str = "", high: float | None = None) -> None:
     _check_finite(key, value)
-    if value <= 0.0:
-        raise _fail(key, value, f"must be > 0{why}")
+    if value <= 0.0 or (high is not None and value > high):
+        allowed = f"must be > 0{why}" if high is None else f"must be in (0, {high:g}]{why}"
+        raise _fail(key, value, allowed)
+
+
+def _check_between(key: str, value: float, low: float, high: float, why: str = "") -> None:
+    _check_finite(key, value)
+    if not low <= value <= high:
+        raise _fail(key, value, f"must be in [{low:g}, {high:g}]{why}")
 
 
 def _check_probability(key: str, value: float) -> None:
@@ -227,6 +292,17 @@ def _check_probability(key: str, value: float) -> None:
 def _check_at_least(key: str, value: int, low: int, why: str = "") -> None:
     if value < low:
         raise _fail(key, value, f"must be an integer >= {low}{why}")
+
+
+_RADIUS_WHY = (
+    " (chunks; the window holds (2r+1)^3 chunks, 35,937 at r = 16, and larger windows "
+    "exhaust memory)"
+)
+
+
+def _check_int_range(key: str, value: int, low: int, high: int, why: str = "") -> None:
+    if not low <= value <= high:
+        raise _fail(key, value, f"must be an integer in [{low}, {high}]{why}")
 
 
 class _Section:
@@ -252,7 +328,7 @@ class _Section:
             if isinstance(expected, type) and issubclass(expected, _Section):
                 if not isinstance(value, expected):
                     raise ConfigError(
-                        f"{key}: expected a section ({expected.__name__}), got {value!r}"
+                        f"{key}: expected a section ({expected.__name__}), got {short_repr(value)}"
                     )
                 continue
             coerced = _coerce(key, value, expected)
@@ -300,7 +376,15 @@ class OccupancyParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_positive(self._key("resolution"), self.resolution)
+        _check_between(
+            self._key("resolution"), self.resolution, MIN_RESOLUTION_M, MAX_RESOLUTION_M, " (m)"
+        )
+        for name in ("occupancy_min_z", "occupancy_max_z"):
+            value = getattr(self, name)
+            if math.isfinite(value) and abs(value) > MAX_Z_M:
+                raise _fail(
+                    self._key(name), value, f"must be in [-{MAX_Z_M:g}, {MAX_Z_M:g}] m or +-.inf"
+                )
         _check_probability(self._key("occupancy_threshold"), self.occupancy_threshold)
         if self.occupancy_min_z > self.occupancy_max_z:
             raise ConfigError(
@@ -331,7 +415,7 @@ class SensorModelParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_positive(self._key("max_range"), self.max_range, " (metres)")
+        _check_positive(self._key("max_range"), self.max_range, " (metres)", MAX_RANGE_M)
         for name in ("hit", "miss", "min", "max"):
             _check_probability(self._key(name), getattr(self, name))
         if self.hit <= 0.5:
@@ -369,7 +453,7 @@ class CoordinateSystemParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_positive(self._key("chunk_size"), self.chunk_size, " (metres)")
+        _check_positive(self._key("chunk_size"), self.chunk_size, " (metres)", MAX_CHUNK_SIZE_M)
 
 
 @dataclass(frozen=True, slots=True)
@@ -407,7 +491,7 @@ class NeighborhoodParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_at_least(self._key("radius"), self.radius, 0, " (chunks)")
+        _check_int_range(self._key("radius"), self.radius, 0, MAX_RADIUS_CHUNKS, _RADIUS_WHY)
 
 
 @dataclass(frozen=True, slots=True)
@@ -430,17 +514,28 @@ class PlanarParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_at_least(self._key("radius"), self.radius, 0, " (chunks)")
+        _check_int_range(self._key("radius"), self.radius, 0, MAX_RADIUS_CHUNKS, _RADIUS_WHY)
         if self.use_relative:
             why = f" (chunks; with {self._key('use_relative')} true it is an offset)"
-            _check_at_least(self._key("z_min"), self.z_min, 0, why)
-            _check_at_least(self._key("z_max"), self.z_max, 0, why)
-        elif self.z_min > self.z_max:
-            raise ConfigError(
-                f"{self._key('z_min')} = {self.z_min!r} is invalid: with "
-                f"{self._key('use_relative')} false it must be <= {self._key('z_max')} = "
-                f"{self.z_max!r} (absolute chunk z range)"
-            )
+            _check_int_range(self._key("z_min"), self.z_min, 0, MAX_RADIUS_CHUNKS, why)
+            _check_int_range(self._key("z_max"), self.z_max, 0, MAX_RADIUS_CHUNKS, why)
+        else:
+            for name in ("z_min", "z_max"):
+                _check_int_range(
+                    self._key(name), getattr(self, name), -MAX_CHUNK_Z, MAX_CHUNK_Z, " (chunk z)"
+                )
+            if self.z_min > self.z_max:
+                raise ConfigError(
+                    f"{self._key('z_min')} = {self.z_min!r} is invalid: with "
+                    f"{self._key('use_relative')} false it must be <= {self._key('z_max')} = "
+                    f"{self.z_max!r} (absolute chunk z range)"
+                )
+            if self.z_max - self.z_min > MAX_Z_SPAN_CHUNKS:
+                raise ConfigError(
+                    f"{self._key('z_min')} = {self.z_min} and {self._key('z_max')} = "
+                    f"{self.z_max} are invalid: the band may span at most {MAX_Z_SPAN_CHUNKS} "
+                    "chunks"
+                )
 
 
 @dataclass(frozen=True, slots=True)
@@ -461,12 +556,12 @@ class TemporalParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_at_least(self._key("radius"), self.radius, 0, " (chunks)")
+        _check_int_range(self._key("radius"), self.radius, 0, MAX_RADIUS_CHUNKS, _RADIUS_WHY)
         key = self._key("age_weightage")
         _check_finite(key, self.age_weightage)
         if not (0.0 <= self.age_weightage <= 1.0):
             raise _fail(key, self.age_weightage, "must be in [0.0, 1.0]")
-        _check_at_least(self._key("max_age_s"), self.max_age_s, 1, " (seconds)")
+        _check_int_range(self._key("max_age_s"), self.max_age_s, 1, MAX_AGE_S, " (seconds)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -542,16 +637,18 @@ class AsyncIOParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        _check_at_least(
+        _check_int_range(
             self._key("num_load_threads"),
             self.num_load_threads,
             1,
+            MAX_THREADS,
             " (with no load thread no load would ever finish)",
         )
-        _check_at_least(
+        _check_int_range(
             self._key("num_save_threads"),
             self.num_save_threads,
             1,
+            MAX_THREADS,
             " (with no save thread no save would ever finish)",
         )
 
@@ -679,6 +776,14 @@ class RollingParams(_Section):
         resolution = occupancy.resolution
         chunk_size = self.rolling.coordinate_system.chunk_size
         n = chunk_size / resolution
+        if math.isfinite(n) and round(n) > MAX_VOXELS_PER_CHUNK_EDGE:
+            raise ConfigError(
+                f"rolling.coordinate_system.chunk_size = {chunk_size!r} is invalid with "
+                f"occupancy.resolution = {resolution!r}: a chunk would be {round(n)} voxels "
+                f"wide, more than the {MAX_VOXELS_PER_CHUNK_EDGE} allowed (n^3 voxels must fit "
+                f"int32 indexing); use chunk_size <= "
+                f"{MAX_VOXELS_PER_CHUNK_EDGE * resolution:.10g} or a coarser resolution"
+            )
         if not math.isfinite(n) or round(n) < 1 or abs(n - round(n)) > _CHUNK_TOLERANCE:
             raise ConfigError(
                 f"rolling.coordinate_system.chunk_size = {chunk_size!r} is invalid: it must be "
@@ -742,15 +847,16 @@ def _unknown_key(key: str) -> ConfigError:
     """The error for an unknown dotted key, suggesting the closest parameter or section."""
     sections = sorted(k for k in _SECTION_KEYS if not key.startswith(f"{k}."))
     candidates = [*PARAMETER_KEYS, *sections]
-    close = difflib.get_close_matches(key, candidates, n=1, cutoff=0.6)
+    probe = key[:200]
+    close = difflib.get_close_matches(probe, candidates, n=1, cutoff=0.6)
     if not close:
         # A misspelt last component under a valid section: compare the last parts only.
-        parent, _, leaf = key.rpartition(".")
+        parent, _, leaf = probe.rpartition(".")
         leaves = [k.rpartition(".")[2] for k in candidates if k.rpartition(".")[0] == parent]
         match = difflib.get_close_matches(leaf, leaves, n=1, cutoff=0.5)
         close = [f"{parent}.{match[0]}" if parent else match[0]] if match else []
     hint = f"; did you mean {close[0]!r}?" if close else ""
-    return ConfigError(f"unknown parameter {key!r}{hint}")
+    return ConfigError(f"unknown parameter {short_repr(key)}{hint}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -760,20 +866,24 @@ def _unknown_key(key: str) -> ConfigError:
 def _flatten(tree: Mapping[Any, Any], prefix: str, out: dict[str, object]) -> None:
     for raw_key, value in tree.items():
         if not isinstance(raw_key, str) or not raw_key:
-            where = f" under {prefix!r}" if prefix else ""
-            raise ConfigError(f"parameter names must be non-empty strings, got {raw_key!r}{where}")
+            where = f" under {short_repr(prefix)}" if prefix else ""
+            raise ConfigError(
+                f"parameter names must be non-empty strings, got {short_repr(raw_key)}{where}"
+            )
         key = f"{prefix}.{raw_key}" if prefix else raw_key
         if key in _SECTION_KEYS:
             if value is None:
                 continue
             if not isinstance(value, Mapping):
                 raise ConfigError(
-                    f"{key} is a section: expected a mapping of parameters, got {value!r}"
+                    f"{key} is a section: expected a mapping of parameters, got {short_repr(value)}"
                 )
             _flatten(value, key, out)
         elif key in PARAMETER_KEYS:
             if isinstance(value, Mapping):
-                raise ConfigError(f"{key} is a parameter, not a section: got a mapping {value!r}")
+                raise ConfigError(
+                    f"{key} is a parameter, not a section: got a mapping {short_repr(value)}"
+                )
             if key in out:
                 raise ConfigError(f"{key} is given twice (nested and dotted forms)")
             out[key] = value
@@ -809,7 +919,7 @@ def params_from_dict(d: Mapping[str, Any]) -> RollingParams:
             a value out of range; the message names the dotted key.
     """
     if not isinstance(d, Mapping):
-        raise ConfigError(f"ros__parameters: expected a mapping, got {d!r}")
+        raise ConfigError(f"ros__parameters: expected a mapping, got {short_repr(d)}")
     flat: dict[str, object] = {}
     _flatten(d, "", flat)
     return _build(RollingParams, flat)
@@ -840,7 +950,7 @@ def dump_params(params: RollingParams | None = None) -> str:
     if params is None:
         params = RollingParams()
     tree = {NODE_NAME: {"ros__parameters": params_to_dict(params)}}
-    body = yaml.safe_dump(tree, sort_keys=False, default_flow_style=False, allow_unicode=True)
+    body = dump_yaml(tree)
     return "# rolling-bonxai parameters (ROS 2 parameters file)\n" + body
 
 
@@ -861,10 +971,11 @@ def _node_sections(document: object, source: str) -> list[Mapping[str, Any]]:
             close = difflib.get_close_matches(str(raw_key), NODE_KEYS, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ConfigError(
-                f"{source}: unknown top-level key {raw_key!r}: expected one of {accepted}{hint}"
+                f"{source}: unknown top-level key {short_repr(raw_key)}: expected one of "
+                f"{accepted}{hint}"
             )
         if key in found:
-            raise ConfigError(f"{source}: node key {raw_key!r} is given twice")
+            raise ConfigError(f"{source}: node key {short_repr(raw_key)} is given twice")
         found[key] = value
     sections: list[Mapping[str, Any]] = []
     for key in NODE_KEYS:
@@ -874,13 +985,16 @@ def _node_sections(document: object, source: str) -> list[Mapping[str, Any]]:
         if not isinstance(node, Mapping) or set(node) != {"ros__parameters"}:
             got = list(node) if isinstance(node, Mapping) else node
             raise ConfigError(
-                f"{source}: {key!r} must hold exactly one key 'ros__parameters', got {got!r}"
+                f"{source}: {short_repr(key)} must hold exactly one key 'ros__parameters', "
+                f"got {short_repr(got)}"
             )
         body = node["ros__parameters"]
         if body is None:
             continue
         if not isinstance(body, Mapping):
-            raise ConfigError(f"{source}: {key}.ros__parameters must be a mapping, got {body!r}")
+            raise ConfigError(
+                f"{source}: {key}.ros__parameters must be a mapping, got {short_repr(body)}"
+            )
         sections.append(body)
     return sections
 
@@ -901,18 +1015,18 @@ def load_params(path: str | Path) -> RollingParams:
     """
     file = Path(path)
     try:
-        text = file.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
+        with file.open("rb") as stream:
+            data = stream.read(MAX_PARAMS_FILE_BYTES + 1)
+    except OSError as err:
         raise ConfigError(f"cannot read parameters file {str(file)!r}: {err}") from err
-    try:
-        document = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as err:
-        mark = err.problem_mark or err.context_mark
-        where = f"{file}, line {mark.line + 1}, column {mark.column + 1}" if mark else str(file)
-        problem = err.problem or err.context or "syntax error"
-        raise ConfigError(f"{where}: YAML syntax error: {problem}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{file}: YAML error: {err}") from err
+    document = load_bounded_yaml(
+        data,
+        source=str(file),
+        error=ConfigError,
+        max_bytes=MAX_PARAMS_FILE_BYTES,
+        max_depth=_MAX_PARAMS_DEPTH,
+        max_nodes=_MAX_PARAMS_NODES,
+    )
     merged: dict[str, object] = {}
     for body in _node_sections(document, str(file)):
         flat: dict[str, object] = {}

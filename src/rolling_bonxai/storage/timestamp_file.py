@@ -16,12 +16,12 @@ chunk on disk matches one of the two pairs.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-import yaml
-
+from rolling_bonxai._safe_yaml import load_bounded_yaml, short_repr
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.errors import ChunkFormatError
 
@@ -34,8 +34,11 @@ __all__ = [
     "read_timestamp_file",
 ]
 
-MAX_TIMESTAMP_FILE_BYTES: Final = 64 * 1024
+MAX_TIMESTAMP_FILE_BYTES: Final = 4096
 """Larger ``.timestamp`` files are rejected before parsing (they hold a handful of ints)."""
+_MAX_DEPTH: Final = 3  # a mapping of scalars is depth 2
+_MAX_NODES: Final = 64
+_LINE_RE: Final = re.compile(r"([a-z][a-z0-9_]{0,31}): ?(-?[0-9]{1,20})")
 
 _STAMP_KEYS: Final = ("creation", "modified", "accessed", "count")
 _INT64_MIN: Final = -(2**63)
@@ -110,10 +113,27 @@ def _get_int(doc: dict[object, object], key: str, lo: int, hi: int, source: str)
         raise ChunkFormatError(f"{source}: timestamp key {key!r} is missing")
     value = doc[key]
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ChunkFormatError(f"{source}: timestamp key {key!r} must be an integer, got {value!r}")
+        raise ChunkFormatError(
+            f"{source}: timestamp key {key!r} must be an integer, got {short_repr(value)}"
+        )
     if not lo <= value <= hi:
-        raise ChunkFormatError(f"{source}: timestamp key {key!r} = {value} is outside [{lo}, {hi}]")
+        raise ChunkFormatError(
+            f"{source}: timestamp key {key!r} = {short_repr(value)} is outside [{lo}, {hi}]"
+        )
     return value
+
+
+def _parse_lines(text: str) -> dict[object, object] | None:
+    """The ``key: int`` lines our writer and C++ produce, without YAML; ``None`` otherwise."""
+    doc: dict[object, object] = {}
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        match = _LINE_RE.fullmatch(line.rstrip())
+        if match is None or match[1] in doc:
+            return None
+        doc[match[1]] = int(match[2])
+    return doc or None
 
 
 def parse_timestamp(text: bytes | str, *, source: str = "<timestamp>") -> TimestampRecord:
@@ -128,8 +148,9 @@ def parse_timestamp(text: bytes | str, *, source: str = "<timestamp>") -> Timest
         The stamp and, if ``bytes`` and ``crc32`` are present, the integrity keys.
 
     Raises:
-        ChunkFormatError: On invalid YAML, a non-mapping, a missing key, a non-integer value
-            or a value out of range, or an incomplete integrity pair.
+        ChunkFormatError: On a file over 4 kB, invalid or over-limit YAML, a non-mapping, a
+            missing key, a non-integer value or a value out of range, or an incomplete
+            integrity pair; values are quoted truncated.
     """
     if len(text) > MAX_TIMESTAMP_FILE_BYTES:
         raise ChunkFormatError(
@@ -137,9 +158,24 @@ def parse_timestamp(text: bytes | str, *, source: str = "<timestamp>") -> Timest
             f"{MAX_TIMESTAMP_FILE_BYTES} allowed"
         )
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ChunkFormatError(f"{source}: timestamp file is not valid YAML: {err}") from err
+        plain = text.decode("utf-8") if isinstance(text, bytes) else text
+    except UnicodeDecodeError as err:
+        raise ChunkFormatError(
+            f"{source}: timestamp file is not UTF-8 (byte {err.start})"
+        ) from None
+    doc: object = _parse_lines(plain)
+    if doc is None:
+        try:
+            doc = load_bounded_yaml(
+                plain,
+                source="its text",
+                error=ChunkFormatError,
+                max_bytes=MAX_TIMESTAMP_FILE_BYTES,
+                max_depth=_MAX_DEPTH,
+                max_nodes=_MAX_NODES,
+            )
+        except ChunkFormatError as err:
+            raise ChunkFormatError(f"{source}: timestamp file is not valid YAML: {err}") from None
     if not isinstance(doc, dict):
         raise ChunkFormatError(
             f"{source}: timestamp file must be a YAML mapping with keys "

@@ -6,7 +6,14 @@ arguments to a function raise the built-in ``ValueError`` instead.
 
 from __future__ import annotations
 
-__all__ = ["ChunkFormatError", "ConfigError", "RollingBonxaiError", "StorageError"]
+__all__ = [
+    "ChunkFormatError",
+    "ConfigError",
+    "RollingBonxaiError",
+    "StorageError",
+    "StoreLockedError",
+    "StoreMismatchError",
+]
 
 
 class RollingBonxaiError(Exception):
@@ -23,3 +30,11 @@ class StorageError(RollingBonxaiError):
 
 class ChunkFormatError(StorageError):
     """A chunk or grid file/buffer that cannot be decoded (truncated, bad header, mismatch)."""
+
+
+class StoreLockedError(StorageError):
+    """Another open store (this or another process) owns the chunk folder; names the holder."""
+
+
+class StoreMismatchError(StorageError):
+    """A chunk folder was made with another resolution or chunk size; names both values."""

@@ -227,7 +227,11 @@ class RollingOccupancyMap:
         self._store: FileChunkStore | None = None
         self._io: ChunkIO | None = None
         if p.rolling.asyncio.enable_io:
-            self._store = FileChunkStore(p.rolling.storage.full_save_folder_path)
+            self._store = FileChunkStore(
+                p.rolling.storage.full_save_folder_path,
+                resolution=p.occupancy.resolution,
+                chunk_size=p.rolling.coordinate_system.chunk_size,
+            )
             self._io = ChunkIO(
                 self._store,
                 self._coords,
@@ -679,8 +683,12 @@ class RollingOccupancyMap:
                 self.flush()
         finally:
             self._closed = True
-            if self._io is not None:
-                self._io.close()
+            try:
+                if self._io is not None:
+                    self._io.close()
+            finally:
+                if self._store is not None:
+                    self._store.close()  # releases the store's lock
 
     def __del__(self) -> None:
         dirty = sum(getattr(self, "_active", {}).values())

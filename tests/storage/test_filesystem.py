@@ -93,6 +93,7 @@ def test_index_built_at_startup(tmp_path: Path, caplog: pytest.LogCaptureFixture
     leftover = tmp_path / "4_5_6" / ".4_5_6.chunk.0123456789ab.rbtmp"
     leftover.write_bytes(b"half written")
     (tmp_path / ".write_test.aaaaaaaaaaaa.rbtmp").write_bytes(b"")
+    store.close()
     with caplog.at_level(logging.INFO, logger="rolling_bonxai.storage.filesystem"):
         again = FileChunkStore(tmp_path)
     assert again.keys() == {(1, -2, 3), (4, 5, 6)}
@@ -119,6 +120,7 @@ def test_cpp_stamp_without_integrity(tmp_path: Path) -> None:
     # A C++-written chunk without any stamp reads too, and gets a fresh stamp (count 1).
     (tmp_path / "5_5_5").mkdir()
     (tmp_path / "5_5_5" / "5_5_5.chunk").write_bytes(b"x")
+    store.close()
     store = FileChunkStore(tmp_path)
     assert store.timestamp((5, 5, 5)) is None
     assert store.read((5, 5, 5), 9) == b"x"
@@ -143,7 +145,7 @@ def test_corruption_detected(tmp_path: Path, damage: str) -> None:
         path.write_bytes(data[:100] + bytes([data[100] ^ 0x10]) + data[101:])
     else:
         path.write_bytes(data + b"\x00")
-    for fresh in (store, FileChunkStore(tmp_path)):
+    for fresh in (store, FileChunkStore(tmp_path, read_only=True)):
         with pytest.raises(ChunkFormatError, match="checksum mismatch") as info:
             fresh.read((2, 2, 2), 2)
         assert f"expected crc32 {zlib.crc32(data):#010x}" in str(info.value)
@@ -171,7 +173,7 @@ def test_quarantine(tmp_path: Path) -> None:
     assert moved.read_bytes() == b"bad!"
     assert store.quarantined_count == 2
     # The quarantine folder is not mistaken for a chunk, and is not warned about.
-    assert FileChunkStore(tmp_path).keys() == frozenset()
+    assert FileChunkStore(tmp_path, read_only=True).keys() == frozenset()
     with pytest.raises(KeyError):
         store.quarantine((0, -1, 0), "again", 6)
 
@@ -182,6 +184,7 @@ def test_interrupted_chunk_write_keeps_old_version(
     """Simulate a crash between step 1 (stamp) and step 2 (chunk) of the write protocol."""
     store = FileChunkStore(tmp_path)
     store.write((1, 1, 1), b"old version", 1)
+    store.close()
     real = filesystem._atomic_write
 
     def crash_on_chunk(path: Path, data: bytes) -> None:
@@ -191,8 +194,8 @@ def test_interrupted_chunk_write_keeps_old_version(
 
     monkeypatch.setattr(filesystem, "_atomic_write", crash_on_chunk)
     for attempt in (b"newer version", b"newest version!"):
-        with pytest.raises(KeyboardInterrupt):
-            FileChunkStore(tmp_path).write((1, 1, 1), attempt, 2)
+        with FileChunkStore(tmp_path) as writer, pytest.raises(KeyboardInterrupt):
+            writer.write((1, 1, 1), attempt, 2)
         integrity = read_timestamp_file(store.timestamp_path((1, 1, 1))).integrity
         assert integrity is not None and integrity.size_bytes == len(attempt)
         assert integrity.prev_size_bytes == len(b"old version")
@@ -220,7 +223,7 @@ def test_failed_write_restores_stamp(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert store.timestamp_path((1, 1, 1)).read_bytes() == before
     assert not store.timestamp_path((2, 2, 2)).exists()
     assert store.keys() == {(1, 1, 1)}
-    assert FileChunkStore(tmp_path).read((1, 1, 1), 3) == b"old"
+    assert FileChunkStore(tmp_path, read_only=True).read((1, 1, 1), 3) == b"old"
 
 
 def test_threads(tmp_path: Path) -> None:
@@ -243,6 +246,7 @@ def test_threads(tmp_path: Path) -> None:
     for t in threads:
         t.join()
     assert errors == []
+    store.close()
     fresh = FileChunkStore(tmp_path)
     assert fresh.keys() == {(0, 0, 0), (1, 0, 0), (2, 0, 0)}
     for key in sorted(fresh.keys()):
@@ -283,10 +287,10 @@ def test_sigkill_never_tears(tmp_path: Path) -> None:
         proc.wait()
         proc.stdout.close()
         assert proc.returncode == -signal.SIGKILL
-        store = FileChunkStore(tmp_path)
-        assert store.keys() == {(k, -k, 0) for k in range(n_keys)}
-        for key in sorted(store.keys()):
-            assert store.read(key, 0) in versions
+        with FileChunkStore(tmp_path) as store:  # the killed writer's lock is gone
+            assert store.keys() == {(k, -k, 0) for k in range(n_keys)}
+            for key in sorted(store.keys()):
+                assert store.read(key, 0) in versions
         assert _tmp_files(tmp_path) == []
 
 
@@ -312,6 +316,7 @@ def test_disk_full(tiny_fs: Path) -> None:
         store.write((0, 0, 0), big, 3)
     assert _tmp_files(tiny_fs) == []
     assert store.read((0, 0, 0), 4) == small
+    store.close()
     fresh = FileChunkStore(tiny_fs / "map")
     assert fresh.keys() == {(0, 0, 0)}
     assert fresh.read((0, 0, 0), 5) == small
@@ -329,7 +334,9 @@ def test_read_only(tiny_fs: Path, caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.WARNING, logger="rolling_bonxai.storage.filesystem"):
         assert store.read((0, 0, 0), 3) == b"keep me"  # the failing touch is only logged
     assert "cannot record access" in caplog.text
+    store.close()
     with pytest.raises(StorageError, match="read-only or not permitted"):
         FileChunkStore(tiny_fs / "map")
+    assert FileChunkStore(tiny_fs / "map", read_only=True).read((0, 0, 0), 4) == b"keep me"
     assert run_command("mount", "-o", "remount,rw", str(tiny_fs)).returncode == 0
     assert FileChunkStore(tiny_fs / "map").read((0, 0, 0), 4) == b"keep me"

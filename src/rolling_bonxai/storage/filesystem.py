@@ -14,8 +14,20 @@ Write protocol (a SIGKILL at any instant leaves each file old or new, the pair c
 
 Each file write goes to a temporary file in the same directory, is flushed and fsynced,
 ``os.replace``-d over the target, and the directory is fsynced. On read a chunk is valid if
-its (size, crc32) equals either pair of its stamp. One process owns a root at a time; within
-it, operations on one key are serialized and different keys proceed in parallel.
+its (size, crc32) equals either pair of its stamp.
+
+One owner per root: a writable store holds an OS lock on ``<root>/.rolling_bonxai.lock``
+(:mod:`~rolling_bonxai.storage.lock`) from construction to :meth:`FileChunkStore.close`; a
+second writable store on the same root, in this process or another, gets a
+:class:`~rolling_bonxai.errors.StoreLockedError`. ``read_only=True`` takes no lock and never
+writes, quarantines or removes anything (inspect, export, viewers). Within the owner,
+operations on one key are serialized and different keys proceed in parallel.
+
+The store describes itself with ``<root>/rolling_bonxai_store.yaml``
+(:mod:`~rolling_bonxai.storage.manifest`): resolution, chunk size, cell format. Opened with a
+``resolution`` and ``chunk_size``, the store checks them against the manifest and refuses a
+mismatch (:class:`~rolling_bonxai.errors.StoreMismatchError`); a folder without a manifest
+is adopted (see :meth:`FileChunkStore.__init__`).
 """
 
 from __future__ import annotations
@@ -26,15 +38,29 @@ import os
 import re
 import secrets
 import threading
+import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
+from types import TracebackType
 from typing import Final
 
+import numpy as np
+
+from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
-from rolling_bonxai.errors import ChunkFormatError, ConfigError, StorageError
+from rolling_bonxai.errors import ChunkFormatError, ConfigError, StorageError, StoreMismatchError
+from rolling_bonxai.grid.bonxai_format import decode_cells
+from rolling_bonxai.storage.lock import StoreLock
+from rolling_bonxai.storage.manifest import (
+    MANIFEST_NAME,
+    MAX_MANIFEST_BYTES,
+    StoreManifest,
+    header_resolution_matches,
+)
 from rolling_bonxai.storage.timestamp_file import (
     ChunkIntegrity,
     TimestampRecord,
@@ -51,6 +77,7 @@ QUARANTINE_DIR: Final = "_quarantine"
 _TMP_SUFFIX: Final = ".rbtmp"
 _KEY_RE: Final = re.compile(r"^(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))$")
 _REASON_RE: Final = re.compile(r"[^A-Za-z0-9_-]+")
+_ADOPTION_SAMPLES: Final = 8  # chunk files read to check a folder without a manifest
 
 Key = tuple[int, int, int]
 
@@ -112,43 +139,251 @@ def _atomic_write(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def _writer_name() -> str:
+    try:
+        version = metadata.version("rolling-bonxai")
+    except metadata.PackageNotFoundError:
+        version = "(development)"
+    return f"rolling-bonxai {version}"
+
+
 class FileChunkStore:
     """Synchronous, thread-safe chunk store on a local filesystem.
 
     Args:
-        root: Base folder (``rolling.storage.full_save_folder_path``); created if missing.
+        root: Base folder (``rolling.storage.full_save_folder_path``); created if missing
+            (unless ``read_only``).
+        resolution: Voxel edge in metres the store must hold; with ``chunk_size``, checked
+            against the manifest (or recorded in a new one). ``None`` (both): the geometry is
+            not checked and no manifest is written (the store treats chunks as opaque bytes).
+        chunk_size: Chunk edge in metres (a whole number of voxels); given with
+            ``resolution``.
+        read_only: Take no lock and never write: no folder creation, no manifest, no
+            temporary-file clean-up, no access stamps, no quarantine (``write``, ``touch`` and
+            ``quarantine`` raise :class:`StorageError`). For inspect, export and viewers,
+            which may run while a mapper owns the store.
+        clock_ns: Wall clock for the manifest's ``created_ns``, ns since the Unix epoch.
+
+    Opening a folder that has chunk files but no manifest (written by C++ or by an older
+    rolling-bonxai) *adopts* it: up to 8 chunk files are read; a header with another
+    resolution, or cells outside their chunk for ``chunk_size``, is a mismatch; otherwise
+    the manifest is written from ``resolution`` and ``chunk_size`` (the chunk size cannot be
+    read from chunk files, so the one asked for is recorded, and this is logged).
 
     Raises:
-        ConfigError: If ``root`` is empty.
-        StorageError: If the folder cannot be created or written (names path and reason).
+        ConfigError: If ``root`` is empty, or the geometry is not a whole number of voxels.
+        ValueError: If only one of ``resolution`` and ``chunk_size`` is given.
+        StoreLockedError: If another writable store (this or another process) holds the
+            root; names the holder's pid, host and start time.
+        StoreMismatchError: If the manifest or the chunk files disagree with ``resolution``
+            or ``chunk_size``; names both values.
+        StorageError: If the folder cannot be created, locked or written, or the manifest is
+            unreadable (names path and reason).
     """
 
-    def __init__(self, root: Path | str) -> None:
+    def __init__(
+        self,
+        root: Path | str,
+        *,
+        resolution: float | None = None,
+        chunk_size: float | None = None,
+        read_only: bool = False,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
         if isinstance(root, str) and not root.strip():
             raise ConfigError(
                 "storage folder is empty: set rolling.storage.full_save_folder_path to a "
                 "writable directory"
             )
+        if (resolution is None) != (chunk_size is None):
+            raise ValueError(
+                "FileChunkStore needs both resolution and chunk_size (or neither), got "
+                f"resolution={resolution!r}, chunk_size={chunk_size!r}"
+            )
         self._root = Path(root)
+        self._coords = (
+            ChunkCoordinateSystem(resolution, chunk_size)
+            if resolution is not None and chunk_size is not None
+            else None
+        )
+        self._read_only = bool(read_only)
+        self._clock_ns = clock_ns
         self._lock = threading.Lock()
         self._key_locks: dict[Key, threading.Lock] = {}
         self._index: dict[Key, _Entry] = {}
         self._bytes_written = 0
         self._bytes_read = 0
         self._quarantined = 0
+        self._owner: StoreLock | None = None
+        self._closed = False
+        self._manifest: StoreManifest | None = None
+        if self._read_only:
+            if not self._root.is_dir():
+                raise StorageError(
+                    f"{self._root} is not a folder: pass the folder of an existing chunk store "
+                    "(rolling.storage.full_save_folder_path)"
+                )
+            self._scan()
+            self._manifest = self._open_manifest()
+            return
         try:
             self._root.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise _storage_error("create the storage folder", self._root, err) from err
-        probe = self._root / f".write_test.{secrets.token_hex(6)}{_TMP_SUFFIX}"
+        # The lock comes before anything that writes or removes files in the root.
+        self._owner = StoreLock(self._root)
         try:
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as err:
-            with suppress(OSError):
+            probe = self._root / f".write_test.{secrets.token_hex(6)}{_TMP_SUFFIX}"
+            try:
+                probe.write_bytes(b"")
                 probe.unlink()
-            raise _storage_error("write into the storage folder", self._root, err) from err
-        self._scan()
+            except OSError as err:
+                with suppress(OSError):
+                    probe.unlink()
+                raise _storage_error("write into the storage folder", self._root, err) from err
+            self._scan()
+            self._manifest = self._open_manifest()
+        except BaseException:
+            self._owner.release()
+            self._owner = None
+            raise
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        """Release the store's lock (idempotent); writes are refused afterwards.
+
+        Reads still work. Call it when the map is closed (``RollingOccupancyMap.close`` does).
+        """
+        self._closed = True
+        if self._owner is not None:
+            self._owner.release()
+            self._owner = None
+
+    def __enter__(self) -> FileChunkStore:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def read_only(self) -> bool:
+        """Whether the store was opened read-only (no lock, never writes)."""
+        return self._read_only
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+    @property
+    def manifest(self) -> StoreManifest | None:
+        """The store's geometry, from its manifest or recorded at open.
+
+        Read-only, a folder without a manifest gets one inferred in memory (never written);
+        ``None`` for a store without a manifest opened without a geometry.
+        """
+        return self._manifest
+
+    def _check_writable(self, action: str) -> None:
+        if self._read_only:
+            raise StorageError(
+                f"cannot {action} in {self._root}: the store was opened read-only "
+                "(FileChunkStore(root, read_only=True))"
+            )
+        if self._closed:
+            raise StorageError(f"cannot {action} in {self._root}: the store is closed")
+
+    # ------------------------------------------------------------------ manifest
+
+    def _open_manifest(self) -> StoreManifest | None:
+        """Read and check the manifest, or adopt the folder and write one (see the class)."""
+        path = self._root / MANIFEST_NAME
+        try:
+            with path.open("rb") as stream:
+                text: bytes | None = stream.read(MAX_MANIFEST_BYTES + 1)
+        except FileNotFoundError:
+            text = None
+        except OSError as err:
+            raise _storage_error("read the store manifest", path, err) from err
+        coords = self._coords
+        if text is not None:
+            manifest = StoreManifest.from_text(text, source=str(path))
+            if coords is not None:
+                manifest.check(coords.resolution, coords.chunk_size, store=str(self._root))
+            return manifest
+        if coords is None:
+            log.debug("%s has no manifest and no geometry was given: not checked", self._root)
+            return None
+        self._check_chunks_fit(coords)
+        manifest = StoreManifest.for_geometry(
+            coords.resolution,
+            coords.chunk_size,
+            created_ns=self._clock_ns(),
+            created_by=_writer_name(),
+        )
+        if self._read_only:
+            return manifest
+        try:
+            _atomic_write(path, manifest.to_text().encode("utf-8"))
+        except OSError as err:
+            raise _storage_error("write the store manifest", path, err) from err
+        if self._index:
+            log.warning(
+                "adopted %s (%d chunks, no %s): resolution checked against the chunk headers; "
+                "the chunk size (%g m) cannot be read from chunk files and was recorded as "
+                "given",
+                self._root,
+                len(self._index),
+                MANIFEST_NAME,
+                coords.chunk_size,
+            )
+        else:
+            log.info("new chunk store %s: wrote %s", self._root, MANIFEST_NAME)
+        return manifest
+
+    def _check_chunks_fit(self, coords: ChunkCoordinateSystem) -> None:
+        """Refuse a folder whose chunk files were made with another geometry.
+
+        Reads up to ``_ADOPTION_SAMPLES`` chunk files; unreadable ones are skipped (their
+        own load will report them).
+
+        Raises:
+            StoreMismatchError: If a header has another resolution, or a chunk holds cells
+                outside its own voxel range for ``coords`` (another chunk size).
+        """
+        for key in sorted(self._index)[:_ADOPTION_SAMPLES]:
+            chunk = self.chunk_path(key)
+            try:
+                cells = decode_cells(chunk.read_bytes(), source=str(chunk))
+            except (OSError, ChunkFormatError) as err:
+                log.debug("adoption check skips %s: %s", chunk, err)
+                continue
+            advice = (
+                "choose a new folder for rolling.storage.full_save_folder_path, or set the "
+                "parameters to the store's values"
+            )
+            if not header_resolution_matches(cells.resolution, coords.resolution):
+                raise StoreMismatchError(
+                    f"chunk store {self._root} holds chunks of resolution {cells.resolution!r} m "
+                    f"(e.g. {chunk}), but this map asks for occupancy.resolution "
+                    f"{coords.resolution!r} m: {advice}"
+                )
+            if cells.voxels.shape[0] == 0:
+                continue
+            owners = coords.chunk_from_voxel(cells.voxels)
+            if not bool(np.all(owners == np.asarray(key, dtype=owners.dtype))):
+                raise StoreMismatchError(
+                    f"chunk store {self._root} was made with another chunk size: {chunk} holds "
+                    f"cells outside chunk {self.key_name(key)} for "
+                    f"rolling.coordinate_system.chunk_size {coords.chunk_size!r} m "
+                    f"({coords.voxels_per_chunk} voxels): {advice}"
+                )
 
     # ------------------------------------------------------------------ paths and index
 
@@ -212,7 +447,8 @@ class FileChunkStore:
             raise _storage_error("list the storage folder", self._root, err) from err
         for child in children:
             if child.name.endswith(_TMP_SUFFIX) and child.is_file():
-                self._remove_leftover(child)
+                if not self._read_only:
+                    self._remove_leftover(child)
                 continue
             if not child.is_dir() or child.name == QUARANTINE_DIR:
                 continue
@@ -221,11 +457,12 @@ class FileChunkStore:
                 log.warning("ignoring %s: directory name is not <x>_<y>_<z>", child)
                 continue
             key = (int(match[1]), int(match[2]), int(match[3]))
-            try:
-                for leftover in child.glob(f"*{_TMP_SUFFIX}"):
-                    self._remove_leftover(leftover)
-            except OSError as err:
-                log.warning("cannot list %s: %s", child, err)
+            if not self._read_only:
+                try:
+                    for leftover in child.glob(f"*{_TMP_SUFFIX}"):
+                        self._remove_leftover(leftover)
+                except OSError as err:
+                    log.warning("cannot list %s: %s", child, err)
             if self.chunk_path(key).is_file():
                 self._index[key] = _Entry(record=self._load_record(key))
         log.debug("indexed %d chunks in %s", len(self._index), self._root)
@@ -273,6 +510,7 @@ class FileChunkStore:
             StorageError: If a file cannot be written ("disk full", "read-only or not
                 permitted", ...); the previous chunk stays readable.
         """
+        self._check_writable("write a chunk")
         payload = bytes(data)
         with self._locked(key):
             chunk = self.chunk_path(key)
@@ -361,6 +599,9 @@ class FileChunkStore:
     def read(self, key: Key, now_ns: int) -> bytes:
         """Read a chunk, verify it against its stamp, then record the access.
 
+        A read-only store records no access and, on a checksum mismatch, reads the stamp
+        again once (the owner may have rewritten the chunk since the view was opened).
+
         Args:
             key: Chunk coordinate (x, y, z).
             now_ns: Wall-clock time, ns since the Unix epoch; becomes ``accessed``.
@@ -390,6 +631,10 @@ class FileChunkStore:
                 entry = _Entry(record=self._load_record(key))
             pair = (len(data), zlib.crc32(data))
             integrity = entry.record.integrity if entry.record is not None else None
+            if self._read_only and integrity is not None and not integrity.matches(*pair):
+                # The owner may have rewritten the chunk since this view was opened.
+                entry = _Entry(record=self._load_record(key))
+                integrity = entry.record.integrity if entry.record is not None else None
             if integrity is not None and not integrity.matches(*pair):
                 expected = f"crc32 {integrity.crc32:#010x} ({integrity.size_bytes} bytes)"
                 if integrity.prev_crc32 is not None:
@@ -405,7 +650,8 @@ class FileChunkStore:
             with self._lock:
                 self._index[key] = entry
                 self._bytes_read += len(data)
-            self._touch_locked(key, now_ns, entry)
+            if not self._read_only and not self._closed:
+                self._touch_locked(key, now_ns, entry)
         return data
 
     def touch(self, key: Key, now_ns: int) -> ChunkTimestamp | None:
@@ -419,8 +665,11 @@ class FileChunkStore:
             now_ns: Wall-clock time, ns since the Unix epoch.
 
         Returns:
-            The new stamp, or ``None`` if the key is unknown or the write failed.
+            The new stamp, or ``None`` if the key is unknown, the write failed, or the store
+            is read-only or closed.
         """
+        if self._read_only or self._closed:
+            return None
         with self._locked(key):
             with self._lock:
                 entry = self._index.get(key)
@@ -466,6 +715,7 @@ class FileChunkStore:
             KeyError: If neither file exists.
             StorageError: If the files cannot be moved.
         """
+        self._check_writable("quarantine a chunk")
         label = _REASON_RE.sub("_", reason).strip("_") or "unspecified"
         with self._locked(key):
             chunk, stamp_path = self.chunk_path(key), self.timestamp_path(key)

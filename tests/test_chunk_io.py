@@ -325,7 +325,7 @@ def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO])
                 newest[key] = random_cells(rng, key, int(rng.integers(1, 200)))
                 io.submit_save(key, newest[key])
     assert io.flush(timeout_s=WAIT_S)
-    fresh = FileChunkStore(io._store.root)
+    fresh = FileChunkStore(io._store.root, read_only=True)  # io still owns the store
     assert fresh.keys() == set(newest)
     for key, cells in newest.items():
         assert_same(file_cells(fresh, key), cells)

@@ -165,7 +165,7 @@ def _check_versions(root: Path, logs: dict[Key, TrialLog], known: dict[Key, str 
 
 def _check_folder_loads(root: Path) -> dict[Key, str | None]:
     """Integrity check, decode, and a full load in a new map; returns the versions found."""
-    store = FileChunkStore(root)
+    store = FileChunkStore(root, read_only=True)
     keys = sorted(store.keys())
     assert keys, "nothing was ever saved"
     files: dict[Key, tuple[str, Cells]] = {}

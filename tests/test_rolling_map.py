@@ -90,7 +90,7 @@ def test_close_saves_every_dirty_chunk(store_root: Path) -> None:
     cells = {key: as_dict(*rm.chunk_cells(key)) for key in dirty}
     rm.close()
     rm.close()  # idempotent
-    store = FileChunkStore(store_root)
+    store = FileChunkStore(store_root, read_only=True)
     assert set(store.keys()) == set(dirty)
     for key in dirty:
         decoded = decode_cells(store.read(key, 0))
@@ -108,7 +108,7 @@ def test_reopen_continues_the_saved_map(store_root: Path) -> None:
         rm.wait_for_loads(timeout_s=30)
         assert as_dict(*rm.cells()) == first
         stats = rm.stats()
-        assert stats.chunks_loaded == len(FileChunkStore(store_root).keys())
+        assert stats.chunks_loaded == len(FileChunkStore(store_root, read_only=True).keys())
 
 
 def test_rays_update_loaded_chunks_even_when_the_endpoint_chunk_is_not_loaded() -> None:
@@ -171,7 +171,7 @@ def test_empty_cloud_moves_the_window_without_touching_cells(store_root: Path) -
         assert rm.dirty_chunks() == []
         stats = rm.insert_point_cloud(np.zeros((0, 3)), (5.0, 0.0, 0.0))
         assert stats.transition and stats.chunks_evicted > 0
-    assert not FileChunkStore(store_root).keys()  # nothing dirty, nothing written
+    assert not FileChunkStore(store_root, read_only=True).keys()  # nothing dirty, nothing written
 
 
 def test_queries_answer_unknown_outside_memory(store_root: Path) -> None:
@@ -189,7 +189,7 @@ def test_queries_answer_unknown_outside_memory(store_root: Path) -> None:
 def test_corrupt_chunk_is_moved_aside_counted_and_never_overwritten(store_root: Path) -> None:
     with RollingOccupancyMap(rolling_params(store_root)) as rm:
         map_ring(rm, 0.0)
-    store = FileChunkStore(store_root)
+    store = FileChunkStore(store_root, read_only=True)
     victim = sorted(store.keys())[0]
     path = store.chunk_path(victim)
     data = bytearray(path.read_bytes())
@@ -205,13 +205,15 @@ def test_corrupt_chunk_is_moved_aside_counted_and_never_overwritten(store_root: 
     quarantined = list((store_root / "_quarantine").glob("*.chunk"))
     assert len(quarantined) == 1
     assert quarantined[0].read_bytes() == bytes(data)  # kept exactly as found
-    assert FileChunkStore(store_root).contains(victim)  # a fresh file took its place
+    assert FileChunkStore(store_root, read_only=True).contains(
+        victim
+    )  # a fresh file took its place
 
 
 def test_wrong_resolution_chunk_is_detected(store_root: Path) -> None:
     with RollingOccupancyMap(rolling_params(store_root)) as rm:
         map_ring(rm, 0.0)
-    store = FileChunkStore(store_root)
+    store = FileChunkStore(store_root, read_only=True)
     victim = sorted(store.keys())[0]
     text = store.chunk_path(victim).read_bytes().replace(b"(0.100000)", b"(0.200000)", 1)
     store.chunk_path(victim).write_bytes(text)
@@ -227,7 +229,7 @@ def test_temporal_policy_replaces_stale_chunks_and_keeps_the_file(store_root: Pa
     params = params.with_overrides(**{"rolling.loading_policy.temporal.max_age_s": 60})
     with RollingOccupancyMap(params, clock_ns=lambda: now[0]) as rm:
         map_ring(rm, 0.0)
-    saved = set(FileChunkStore(store_root).keys())
+    saved = set(FileChunkStore(store_root, read_only=True).keys())
     now[0] += 61 * 10**9
     with RollingOccupancyMap(params, clock_ns=lambda: now[0]) as rm:
         move(rm, 0.0)
@@ -293,7 +295,7 @@ def test_a_failed_read_is_retried_and_never_replaced_by_an_empty_chunk(store_roo
     with RollingOccupancyMap(rolling_params(store_root)) as rm:
         map_ring(rm, 0.0)
         before = as_dict(*rm.cells())
-    store = FileChunkStore(store_root)
+    store = FileChunkStore(store_root, read_only=True)
     victim = max(store.keys(), key=lambda k: len(decode_cells(store.read(k, 0)).logodds))
     path = store.chunk_path(victim)
     kept = path.with_name("kept.bin")

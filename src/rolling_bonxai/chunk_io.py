@@ -790,6 +790,9 @@ class ChunkIO:
     def close(self, timeout_s: float | None = None) -> None:
         """Cancel queued loads, finish running ones, write every pending save, stop threads.
 
+        Then closes the store (releasing its lock): a ChunkIO owns the store it was given.
+        Saves still running after a timeout keep the store open until the process ends.
+
         Failed saves get one more attempt. Idempotent. With a timeout, saves still running
         when it expires go on in the background (their threads are not killed) and are
         reported as unsaved.
@@ -828,6 +831,8 @@ class ChunkIO:
             stats.saves_failed,
             cancelled,
         )
+        if saves_done:  # saves still running after a timeout keep the store (and its lock)
+            self._store.close()  # the store's lock is released with the I/O that owned it
         if unsaved:
             raise self._unsaved_error(unsaved)
 

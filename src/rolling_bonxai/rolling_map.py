@@ -683,12 +683,8 @@ class RollingOccupancyMap:
                 self.flush()
         finally:
             self._closed = True
-            try:
-                if self._io is not None:
-                    self._io.close()
-            finally:
-                if self._store is not None:
-                    self._store.close()  # releases the store's lock
+            if self._io is not None:
+                self._io.close()
 
     def __del__(self) -> None:
         dirty = sum(getattr(self, "_active", {}).values())

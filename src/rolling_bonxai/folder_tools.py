@@ -126,13 +126,21 @@ def inspect_chunks(root: Path, threshold_logodds: int = 0) -> FolderReport:
         One :class:`ChunkInfo` per chunk and the quarantined files.
 
     Raises:
-        StorageError: if ``root`` is not a folder.
+        StorageError: if ``root`` is not a folder, or holds no chunk store (neither a
+            manifest nor any chunk folder: e.g. a data folder given by mistake).
     """
     from rolling_bonxai.grid.bonxai_format import decode_cells
+    from rolling_bonxai.storage.manifest import MANIFEST_NAME
     from rolling_bonxai.storage.timestamp_file import read_timestamp_file
 
+    files = list(chunk_files(root))
+    if not files and not (root / MANIFEST_NAME).is_file():
+        raise StorageError(
+            f"{root} holds no chunk store: no {MANIFEST_NAME} and no <x>_<y>_<z>/<x>_<y>_<z>.chunk "
+            "folders; pass the folder set by rolling.storage.full_save_folder_path"
+        )
     infos: list[ChunkInfo] = []
-    for key, chunk_file in chunk_files(root):
+    for key, chunk_file in files:
         try:
             data = chunk_file.read_bytes()
         except OSError as err:

@@ -48,7 +48,7 @@ from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import ChunkFormatError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
-from rolling_bonxai.grid.scan import as_points
+from rolling_bonxai.grid.scan import as_points, scan_endpoints
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.types import ChunkKey
 
@@ -61,6 +61,7 @@ _MAX_SEARCH_RADIUS = 16
 _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
+_INT32_VOXEL_REACH = 2.0**31 - 2  # voxel indices (with a margin for rounding) fit int32
 
 
 @dataclass(frozen=True, slots=True)
@@ -335,9 +336,11 @@ class RollingOccupancyMap:
         """
         self._check_open()
         started = time.perf_counter()
+        # Every check comes before the first state change: a refused cloud has no effect.
         cloud, n_in, n_outside_z = self._filter_height(points)
         sensor = _check_origin(origin)
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
+        self._check_reach(cloud, sensor, range_m)
 
         loaded = self._merge_finished_loads()
         self._retry_failed_loads()
@@ -379,6 +382,26 @@ class RollingOccupancyMap:
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
         return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
+
+    def _check_reach(
+        self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
+    ) -> None:
+        """Refuse a bad ``max_range`` or a scan whose voxels leave the int32 range.
+
+        Every endpoint lies within ``max_range`` of the sensor, so ``|sensor| + max_range``
+        bounds them; only past that bound is the scan itself checked (the same validation
+        the occupancy update would do after the window had moved).
+
+        Raises:
+            ValueError: As the occupancy update would, but before anything changed.
+        """
+        if not (isinstance(range_m, int | float) and math.isfinite(range_m) and range_m > 0):
+            raise ValueError(
+                f"max_range must be a positive finite number of metres, got {range_m!r}"
+            )
+        reach = (float(np.max(np.abs(sensor))) + float(range_m)) / self._map.resolution
+        if reach >= _INT32_VOXEL_REACH:
+            scan_endpoints(cloud, sensor, float(range_m), 1.0 / self._map.resolution)
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
         """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""

@@ -36,6 +36,8 @@ from rolling_bonxai.errors import (  # noqa: E402
     ConfigError,
     RollingBonxaiError,
     StorageError,
+    StoreLockedError,
+    StoreMismatchError,
 )
 from rolling_bonxai.grid import (  # noqa: E402
     OccupancyMap,
@@ -75,6 +77,8 @@ __all__ = [
     "RollingParams",
     "RollingStats",
     "StorageError",
+    "StoreLockedError",
+    "StoreMismatchError",
     "TemporalNeighborhoodPolicy",
     "TransitionManager",
     "TransitionState",

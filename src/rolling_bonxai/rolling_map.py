@@ -395,13 +395,17 @@ class RollingOccupancyMap:
         Raises:
             ValueError: As the occupancy update would, but before anything changed.
         """
-        if not (isinstance(range_m, int | float) and math.isfinite(range_m) and range_m > 0):
+        try:
+            range_f = float(range_m)
+        except (TypeError, ValueError):
+            range_f = math.nan
+        if not (math.isfinite(range_f) and range_f > 0):
             raise ValueError(
                 f"max_range must be a positive finite number of metres, got {range_m!r}"
             )
-        reach = (float(np.max(np.abs(sensor))) + float(range_m)) / self._map.resolution
+        reach = (float(np.max(np.abs(sensor))) + range_f) / self._map.resolution
         if reach >= _INT32_VOXEL_REACH:
-            scan_endpoints(cloud, sensor, float(range_m), 1.0 / self._map.resolution)
+            scan_endpoints(cloud, sensor, range_f, 1.0 / self._map.resolution)
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
         """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""

@@ -133,6 +133,8 @@ for index in range(start, start + count):
         signal.setitimer(signal.ITIMER_REAL, 0.0)
     print(json.dumps({"i": index, "o": outcome}), flush=True)
 print(json.dumps({"rss_end_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}), flush=True)
+import shutil
+shutil.rmtree(tmp, ignore_errors=True)
 """
 
 
@@ -198,7 +200,7 @@ def make_case(family: str, seed: int, index: int) -> bytes:
     if family == "chunks":
         base = _chunk_seed(rng)
         header_tokens = [b"1_0", b"1e-320", b"nan", b"-0.1", b" ", b"\n", b",", b">", b"("]
-        mutated = _mutate_bytes(rng, base, header_tokens + [b"\xff" * 8, b"\x00" * 8])
+        mutated = _mutate_bytes(rng, base, [*header_tokens, b"\xff" * 8, b"\x00" * 8])
         if rng.random() < 0.2 and len(mutated) > 64:  # a huge root count
             nl = mutated.find(b"\n") + 1
             count = rng.choice([2**32 - 1, 2**31, 10**6, 1]).to_bytes(4, "little")
@@ -226,8 +228,8 @@ def make_case(family: str, seed: int, index: int) -> bytes:
     if rng.random() < 0.2:  # re-indent a line
         i = rng.randrange(len(lines))
         lines[i] = b" " * rng.randint(0, 12) + lines[i].lstrip()
-    return _mutate_bytes(rng, b"\n".join(lines), tokens) if rng.random() < 0.7 else b"\n".join(
-        lines
+    return (
+        _mutate_bytes(rng, b"\n".join(lines), tokens) if rng.random() < 0.7 else b"\n".join(lines)
     )
 
 
@@ -318,7 +320,7 @@ def main() -> int:
     for family in args.families.split(","):
         count = max(1, round(_FAMILIES[family] * args.scale))
         results.append(run_family(family, count, args.seed))
-    print(_report(results, args.seed))  # noqa: T201 - a benchmark script reports on stdout
+    print(_report(results, args.seed))
     bad = sum(
         len(r.crashes) + r.outcomes["hang"] + sum(v for k, v in r.outcomes.items() if ":" in k)
         for r in results

@@ -15,6 +15,8 @@ __all__ = [
     "MissingExtraError",
     "RollingBonxaiError",
     "StorageError",
+    "StoreLockedError",
+    "StoreMismatchError",
 ]
 
 
@@ -73,3 +75,11 @@ class BagReadError(BagError):
 
 class BagTopicError(BagError):
     """The wanted topic is not in the bags; the message lists the PointCloud2 topics there."""
+
+
+class StoreLockedError(StorageError):
+    """Another open store (this or another process) owns the chunk folder; names the holder."""
+
+
+class StoreMismatchError(StorageError):
+    """A chunk folder was made with another resolution or chunk size; names both values."""

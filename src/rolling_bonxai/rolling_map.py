@@ -48,7 +48,7 @@ from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import ChunkFormatError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
-from rolling_bonxai.grid.scan import as_points
+from rolling_bonxai.grid.scan import as_points, scan_endpoints
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.types import ChunkKey
 
@@ -63,6 +63,7 @@ _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the up
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
+_INT32_VOXEL_REACH = 2.0**31 - 2  # voxel indices (with a margin for rounding) fit int32
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,7 +238,11 @@ class RollingOccupancyMap:
         self._store: FileChunkStore | None = None
         self._io: ChunkIO | None = None
         if p.rolling.asyncio.enable_io:
-            self._store = FileChunkStore(p.rolling.storage.full_save_folder_path)
+            self._store = FileChunkStore(
+                p.rolling.storage.full_save_folder_path,
+                resolution=p.occupancy.resolution,
+                chunk_size=p.rolling.coordinate_system.chunk_size,
+            )
             self._io = ChunkIO(
                 self._store,
                 self._coords,
@@ -342,9 +347,11 @@ class RollingOccupancyMap:
         """
         self._check_open()
         started = time.perf_counter()
+        # Every check comes before the first state change: a refused cloud has no effect.
         cloud, n_in, n_outside_z = self._filter_height(points)
         sensor = _check_origin(origin)
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
+        self._check_reach(cloud, sensor, range_m)
 
         loaded = self._merge_finished_loads(math.inf if self._deterministic else None)
         self._retry_failed_loads()
@@ -404,6 +411,30 @@ class RollingOccupancyMap:
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
         return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
+
+    def _check_reach(
+        self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
+    ) -> None:
+        """Refuse a bad ``max_range`` or a scan whose voxels leave the int32 range.
+
+        Every endpoint lies within ``max_range`` of the sensor, so ``|sensor| + max_range``
+        bounds them; only past that bound is the scan itself checked (the same validation
+        the occupancy update would do after the window had moved).
+
+        Raises:
+            ValueError: As the occupancy update would, but before anything changed.
+        """
+        try:
+            range_f = float(range_m)
+        except (TypeError, ValueError):
+            range_f = math.nan
+        if not (math.isfinite(range_f) and range_f > 0):
+            raise ValueError(
+                f"max_range must be a positive finite number of metres, got {range_m!r}"
+            )
+        reach = (float(np.max(np.abs(sensor))) + range_f) / self._map.resolution
+        if reach >= _INT32_VOXEL_REACH:
+            scan_endpoints(cloud, sensor, range_f, 1.0 / self._map.resolution)
 
     def _filter_height(self, points: ArrayLike) -> tuple[NDArray[np.float64], int, int]:
         """Drop points outside [occupancy_min_z, occupancy_max_z] (inclusive), as the node did."""

@@ -235,7 +235,7 @@ def import_cpp_folder(
     stamp = time.time_ns() if now_ns is None else int(now_ns)
     good_paths = dict(good)
     owners = sorted(set(good_paths) | set(by_owner))
-    store = FileChunkStore(dst)
+    store = FileChunkStore(dst, resolution=cs.resolution, chunk_size=cs.chunk_size)
     chunks_written = cells_written = cells_moved = dup_voxels = 0
     try:
         for key in owners:

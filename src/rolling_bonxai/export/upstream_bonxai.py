@@ -311,7 +311,7 @@ def import_upstream_to_store(
     if dst.is_dir() and any(True for _ in iter_chunk_files(dst)):
         raise StorageError(f"{dst} already holds chunks: import into a new or empty folder")
     stamp = time.time_ns() if now_ns is None else int(now_ns)
-    store = FileChunkStore(dst)
+    store = FileChunkStore(dst, resolution=cs.resolution, chunk_size=cs.chunk_size)
     written = 0
     try:
         if voxels.shape[0]:

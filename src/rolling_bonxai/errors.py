@@ -6,7 +6,13 @@ arguments to a function raise the built-in ``ValueError`` instead.
 
 from __future__ import annotations
 
-__all__ = ["ChunkFormatError", "ConfigError", "RollingBonxaiError", "StorageError"]
+__all__ = [
+    "ChunkFormatError",
+    "ConfigError",
+    "RollingBonxaiError",
+    "StorageError",
+    "ViewerError",
+]
 
 
 class RollingBonxaiError(Exception):
@@ -23,3 +29,7 @@ class StorageError(RollingBonxaiError):
 
 class ChunkFormatError(StorageError):
     """A chunk or grid file/buffer that cannot be decoded (truncated, bad header, mismatch)."""
+
+
+class ViewerError(RollingBonxaiError):
+    """The live viewer could not start (port taken, bad address) or record (MCAP file)."""

@@ -1,0 +1,510 @@
+"""A live Foxglove view of the map with no bridge, and the same channels recorded to MCAP.
+
+:class:`LiveView` pulls from a :class:`~rolling_bonxai.pipeline.ServerCore` (it only reads
+it) and publishes, with Foxglove's own schemas:
+
+========================================  ==========================  ======================
+topic                                     schema                      when
+========================================  ==========================  ======================
+``/rolling_bonxai/occupied_voxels``       ``foxglove.PointCloud``     map rate, map changed
+``/rolling_bonxai/chunk_markers``         ``foxglove.SceneUpdate``    map rate, boxes changed
+``/rolling_bonxai/trajectory``            ``foxglove.SceneUpdate``    map rate, path grew
+``/tf``                                   ``foxglove.FrameTransforms``  pose rate, pose moved
+``/rolling_bonxai/chunk_stats``           JSON                        map rate, changed
+``/rolling_bonxai/quick_occupancy_stats`` JSON                        map rate, changed
+``/rolling_bonxai/transition_state``      JSON                        map rate, changed
+``/rolling_bonxai/server_counters``       JSON                        map rate, changed
+========================================  ==========================  ======================
+
+Rates follow the caller's clock (``now_ns``: wall time live, bag time offline). The point
+cloud, the one heavy message, also keeps to a share of the wall time (``max_share``): after a
+cloud that took ``t`` seconds to build and send, the next one waits ``t / max_share``, so a
+big map never stalls mapping. A viewer that connects late gets the latest message of each
+channel when it subscribes (a latch per topic, for the WebSocket only: the MCAP file gets
+each message once). The WebSocket and the MCAP file are two separate Foxglove contexts.
+
+``foxglove-sdk`` is the ``viz`` extra, imported when a :class:`LiveView` is created.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType, TracebackType
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rolling_bonxai.errors import ViewerError
+from rolling_bonxai.pipeline.outputs import (
+    TOPIC_CHUNK_MARKERS,
+    TOPIC_CHUNK_STATS,
+    TOPIC_OCCUPIED_VOXELS,
+    TOPIC_QUICK_STATS,
+    TOPIC_TRANSITION_STATE,
+    ChunkStatsOut,
+    QuickStatsOut,
+    RollingStateOut,
+)
+from rolling_bonxai.plots import MissingExtraError
+
+if TYPE_CHECKING:
+    from rolling_bonxai.pipeline.server import ServerCore
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "JSON_TOPICS",
+    "TOPIC_SERVER_COUNTERS",
+    "TOPIC_TF",
+    "TOPIC_TRAJECTORY",
+    "VIEW_TOPICS",
+    "LiveView",
+    "ViewRates",
+    "ViewStats",
+    "parse_endpoint",
+    "require_foxglove",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT: Final = "127.0.0.1:8765"
+TOPIC_TRAJECTORY: Final = "/rolling_bonxai/trajectory"
+TOPIC_TF: Final = "/tf"
+TOPIC_SERVER_COUNTERS: Final = "/rolling_bonxai/server_counters"
+
+JSON_TOPICS: Final[dict[str, str]] = {
+    TOPIC_CHUNK_STATS: "rolling_bonxai_msgs/ChunkStats",
+    TOPIC_QUICK_STATS: "rolling_bonxai_msgs/QuickOccupancyStats",
+    TOPIC_TRANSITION_STATE: "rolling_bonxai_msgs/RollingState",
+    TOPIC_SERVER_COUNTERS: "rolling_bonxai/ServerCounters",
+}
+"""JSON channels and the title of their JSON Schema."""
+
+VIEW_TOPICS: Final[tuple[str, ...]] = (
+    TOPIC_OCCUPIED_VOXELS,
+    TOPIC_CHUNK_MARKERS,
+    TOPIC_TRAJECTORY,
+    TOPIC_TF,
+    *JSON_TOPICS,
+)
+"""Every channel a :class:`LiveView` advertises (and records)."""
+
+
+def require_foxglove() -> ModuleType:
+    """Import ``foxglove`` (foxglove-sdk).
+
+    Raises:
+        MissingExtraError: if foxglove-sdk is not installed.
+    """
+    try:
+        import foxglove
+    except ImportError as err:
+        raise MissingExtraError(
+            "foxglove-sdk is not installed: install rolling-bonxai[viz] for --foxglove/--mcap"
+        ) from err
+    return foxglove
+
+
+def parse_endpoint(text: str | None) -> tuple[str, int]:
+    """Split ``HOST:PORT`` (``HOST``, ``:PORT``, ``[v6]:PORT``) with 127.0.0.1:8765 defaults.
+
+    Raises:
+        ValueError: if the port is not an integer in [0, 65535] (0 = any free port).
+    """
+    default_host, default_port = DEFAULT_ENDPOINT.split(":")
+    value = (text or "").strip()
+    if not value:
+        return default_host, int(default_port)
+    host, port_text = value, default_port
+    if value.startswith("["):
+        end = value.find("]")
+        if end < 0:
+            raise ValueError(f"bad address {text!r}: missing ']' after the IPv6 host")
+        host, rest = value[1:end], value[end + 1 :]
+        if rest:
+            if not rest.startswith(":"):
+                raise ValueError(f"bad address {text!r}: expected [HOST]:PORT")
+            port_text = rest[1:]
+    elif value.count(":") == 1:
+        host, port_text = value.split(":")
+    host = host or default_host
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"bad address {text!r}: port {port_text!r} is not an integer") from None
+    if not 0 <= port <= 65535:
+        raise ValueError(f"bad address {text!r}: port {port} is not in [0, 65535]")
+    return host, port
+
+
+@dataclass(frozen=True, slots=True)
+class ViewRates:
+    """How often a :class:`LiveView` publishes, at most.
+
+    Attributes:
+        map_hz: Occupied voxels, chunk boxes, trajectory and statistics, Hz (> 0); each is
+            sent only when it changed since the last time.
+        pose_hz: Sensor pose (``/tf``), Hz (> 0); sent when the pose moved.
+        max_share: Share of wall time the point cloud may take (in (0, 1]); None: no
+            budget, the cloud follows ``map_hz`` alone (deterministic recordings).
+    """
+
+    map_hz: float = 1.0
+    pose_hz: float = 10.0
+    max_share: float | None = 0.05
+
+    def __post_init__(self) -> None:
+        if not (self.map_hz > 0.0 and self.pose_hz > 0.0):
+            raise ValueError(f"rates must be > 0 Hz, got map {self.map_hz}, pose {self.pose_hz}")
+        if self.max_share is not None and not 0.0 < self.max_share <= 1.0:
+            raise ValueError(f"max_share must be in (0, 1] or None, got {self.max_share}")
+
+
+@dataclass(slots=True)
+class ViewStats:
+    """What a :class:`LiveView` did (running totals).
+
+    Attributes:
+        updates: Calls of :meth:`LiveView.update`.
+        messages: Messages logged per topic (each counted once, however many sinks).
+        clouds_skipped_budget: Point clouds held back by the wall-time budget.
+        resent_on_subscribe: Latched messages re-sent to late subscribers.
+        seconds: Wall time spent inside ``update`` / ``publish_all``, seconds.
+        cloud_seconds: Of which building and logging point clouds, seconds.
+    """
+
+    updates: int = 0
+    messages: dict[str, int] | None = None
+    clouds_skipped_budget: int = 0
+    resent_on_subscribe: int = 0
+    seconds: float = 0.0
+    cloud_seconds: float = 0.0
+
+    def count(self, topic: str) -> None:
+        """Count one message on ``topic``."""
+        if self.messages is None:
+            self.messages = {}
+        self.messages[topic] = self.messages.get(topic, 0) + 1
+
+
+class _Sink:
+    """One Foxglove context with a channel per view topic."""
+
+    def __init__(self, fox: ModuleType, context: Any) -> None:
+        from foxglove.channels import FrameTransformsChannel, PointCloudChannel, SceneUpdateChannel
+
+        from rolling_bonxai.export import foxglove_messages as fm
+
+        self.context = context
+        self.channels: dict[str, Any] = {
+            TOPIC_OCCUPIED_VOXELS: PointCloudChannel(TOPIC_OCCUPIED_VOXELS, context=context),
+            TOPIC_CHUNK_MARKERS: SceneUpdateChannel(TOPIC_CHUNK_MARKERS, context=context),
+            TOPIC_TRAJECTORY: SceneUpdateChannel(TOPIC_TRAJECTORY, context=context),
+            TOPIC_TF: FrameTransformsChannel(TOPIC_TF, context=context),
+        }
+        schema_types: dict[str, type] = {
+            TOPIC_CHUNK_STATS: ChunkStatsOut,
+            TOPIC_QUICK_STATS: QuickStatsOut,
+            TOPIC_TRANSITION_STATE: RollingStateOut,
+        }
+        from rolling_bonxai.pipeline.server import ServerCounters
+
+        schema_types[TOPIC_SERVER_COUNTERS] = ServerCounters
+        for topic, title in JSON_TOPICS.items():
+            schema = fm.json_schema(schema_types[topic], title)
+            self.channels[topic] = fox.Channel(
+                topic, schema=schema, message_encoding="json", context=context
+            )
+
+    def log(self, topic: str, message: Any, log_time_ns: int) -> None:
+        self.channels[topic].log(message, log_time=max(int(log_time_ns), 0))
+
+    def close(self) -> None:
+        for channel in self.channels.values():
+            channel.close()
+
+
+class _Latch:
+    """The latest message per topic, re-sent to a WebSocket client when it subscribes.
+
+    Implements foxglove's ``ServerListener`` protocol (called on the SDK's threads).
+    """
+
+    def __init__(self, stats: ViewStats) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[Any, int]] = {}
+        self._sink: _Sink | None = None
+        self._stats = stats
+
+    def attach(self, sink: _Sink) -> None:
+        self._sink = sink
+
+    def keep(self, topic: str, message: Any, log_time_ns: int) -> None:
+        with self._lock:
+            self._latest[topic] = (message, log_time_ns)
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            latest = self._latest.get(str(channel.topic))
+        if latest is None or self._sink is None:
+            return
+        self._sink.log(str(channel.topic), latest[0], latest[1])
+        self._stats.resent_on_subscribe += 1
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        return None
+
+
+def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
+    return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
+
+
+class LiveView:
+    """Publish a server core's map to Foxglove live (WebSocket) and/or into an MCAP file.
+
+    Call :meth:`update` after each cloud (it is cheap when nothing is due) and
+    :meth:`publish_all` once at the end (a final snapshot); :meth:`close` stops the server and
+    finishes the file. Usable as a context manager.
+
+    Args:
+        server: ``HOST:PORT`` to serve on (127.0.0.1:8765 by default; port 0 picks a free
+            one, see :attr:`port`), or None for no live server.
+        mcap_path: MCAP file to record the same channels into (overwritten), or None.
+        rates: Publication rates and the point cloud's wall-time budget.
+        sensor_frame_id: Name of the sensor frame in ``/tf`` (child of the map frame).
+        trajectory_points: The path is thinned to at most this many points per message.
+
+    Raises:
+        MissingExtraError: if foxglove-sdk is not installed.
+        ValueError: on a bad ``server`` address or neither output asked for.
+        ViewerError: if the server cannot listen there or the MCAP file cannot be created.
+    """
+
+    def __init__(
+        self,
+        *,
+        server: str | None = DEFAULT_ENDPOINT,
+        mcap_path: Path | None = None,
+        rates: ViewRates | None = None,
+        sensor_frame_id: str = "sensor",
+        trajectory_points: int = 2000,
+    ) -> None:
+        if server is None and mcap_path is None:
+            raise ValueError("LiveView needs a server address, an MCAP path or both")
+        fox = require_foxglove()
+        from rolling_bonxai.export import foxglove_messages
+
+        self._fm = foxglove_messages
+        self._rates = rates or ViewRates()
+        self._sensor_frame_id = sensor_frame_id
+        self._trajectory_points = trajectory_points
+        self._stats = ViewStats()
+        self._latch = _Latch(self._stats)
+        self._sinks: list[_Sink] = []
+        self._server: Any = None
+        self._writer: Any = None
+        self._host: str | None = None
+        self._closed = False
+        # change tracking
+        self._map_ns: int | None = None
+        self._pose_ns: int | None = None
+        self._cloud_not_before_s = 0.0
+        self._mapped_at_cloud: int | None = None
+        self._boxes: tuple[Any, ...] | None = None
+        self._trajectory_len = -1
+        self._pose: NDArray[np.float64] | None = None
+        self._docs: dict[str, dict[str, Any]] = {}
+        try:
+            if server is not None:
+                self._start_server(fox, server)
+            if mcap_path is not None:
+                self._open_mcap(fox, Path(mcap_path))
+        except BaseException:
+            self.close()
+            raise
+
+    def _start_server(self, fox: ModuleType, address: str) -> None:
+        host, port = parse_endpoint(address)
+        context = fox.Context()
+        sink = _Sink(fox, context)
+        try:
+            self._server = fox.start_server(
+                name="rolling-bonxai",
+                host=host,
+                port=port,
+                server_listener=self._latch,
+                context=context,
+            )
+        except Exception as err:
+            sink.close()
+            raise ViewerError(
+                f"cannot start the Foxglove server on {host}:{port}: {err}; "
+                "pick another address with --foxglove HOST:PORT (port 0 = any free port)"
+            ) from err
+        self._host = host
+        self._latch.attach(sink)
+        self._sinks.append(sink)
+        log.info("Foxglove server listening on ws://%s:%d", host, self.port)
+
+    def _open_mcap(self, fox: ModuleType, path: Path) -> None:
+        context = fox.Context()
+        sink = _Sink(fox, context)
+        try:
+            self._writer = fox.open_mcap(path, allow_overwrite=True, context=context)
+        except Exception as err:
+            sink.close()
+            raise ViewerError(
+                f"cannot create the MCAP file {path}: {err}; check that its folder exists "
+                "and is writable"
+            ) from err
+        self._sinks.append(sink)
+        log.info("recording the view to %s", path)
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def port(self) -> int | None:
+        """The port the server listens on (None without a server)."""
+        return None if self._server is None else int(self._server.port)
+
+    @property
+    def url(self) -> str | None:
+        """``ws://HOST:PORT`` of the server (None without a server)."""
+        if self._server is None or self._host is None:
+            return None
+        host = f"[{self._host}]" if ":" in self._host else self._host
+        return f"ws://{host}:{self.port}"
+
+    @property
+    def stats(self) -> ViewStats:
+        """Running totals (a live object)."""
+        return self._stats
+
+    # ------------------------------------------------------------------ publish
+    def update(self, core: ServerCore, now_ns: int) -> None:
+        """Publish what is due at ``now_ns`` and changed since the last time.
+
+        Args:
+            core: The server core to read (never modified).
+            now_ns: The caller's clock, ns (wall time live, bag time offline); also the
+                messages' stamps and MCAP log times.
+        """
+        if self._closed:
+            return
+        started = time.perf_counter()
+        self._stats.updates += 1
+        if _fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):
+            self._pose_ns = now_ns
+            self._publish_pose(core, now_ns, force=False)
+        if _fired(self._map_ns, now_ns, round(1e9 / self._rates.map_hz)):
+            self._map_ns = now_ns
+            self._publish_map(core, now_ns, force=False)
+        self._stats.seconds += time.perf_counter() - started
+
+    def publish_all(self, core: ServerCore, now_ns: int) -> None:
+        """Publish every channel now, changed or not, ignoring rates and the budget."""
+        if self._closed:
+            return
+        started = time.perf_counter()
+        self._publish_pose(core, now_ns, force=True)
+        self._publish_map(core, now_ns, force=True)
+        self._stats.seconds += time.perf_counter() - started
+
+    def _log(self, topic: str, message: Any, now_ns: int) -> None:
+        for sink in self._sinks:
+            sink.log(topic, message, now_ns)
+        self._latch.keep(topic, message, now_ns)
+        self._stats.count(topic)
+
+    def _publish_pose(self, core: ServerCore, now_ns: int, *, force: bool) -> None:
+        pose = core.last_pose
+        if pose is None or (
+            not force and self._pose is not None and np.array_equal(pose, self._pose)
+        ):
+            return
+        self._pose = np.array(pose, dtype=np.float64)
+        message = self._fm.sensor_transform(
+            self._pose, core.frame_id, self._sensor_frame_id, now_ns
+        )
+        self._log(TOPIC_TF, message, now_ns)
+
+    def _publish_map(self, core: ServerCore, now_ns: int, *, force: bool) -> None:
+        self._publish_cloud(core, now_ns, force=force)
+        markers = core.chunk_markers(now_ns)
+        if force or markers.boxes != self._boxes:
+            self._boxes = markers.boxes
+            self._log(TOPIC_CHUNK_MARKERS, self._fm.chunk_scene(markers), now_ns)
+        positions = core.trajectory()
+        if positions.shape[0] and (force or positions.shape[0] != self._trajectory_len):
+            self._trajectory_len = positions.shape[0]
+            scene = self._fm.trajectory_scene(
+                positions, core.frame_id, now_ns, max_points=self._trajectory_points
+            )
+            self._log(TOPIC_TRAJECTORY, scene, now_ns)
+        values: dict[str, Any] = {
+            TOPIC_CHUNK_STATS: core.chunk_stats(now_ns),
+            TOPIC_QUICK_STATS: core.quick_stats(now_ns),
+            TOPIC_TRANSITION_STATE: core.rolling_state(now_ns),
+        }
+        for topic, value in values.items():
+            self._publish_json(topic, self._fm.json_document(value), now_ns, force=force)
+        counters = self._fm.json_document(core.counters)
+        self._publish_json(TOPIC_SERVER_COUNTERS, counters, now_ns, force=force)
+
+    def _publish_json(self, topic: str, doc: dict[str, Any], now_ns: int, *, force: bool) -> None:
+        # A stats message always carries the new stamp: compare the rest.
+        same = {k: v for k, v in doc.items() if k != "stamp_ns"}
+        previous = self._docs.get(topic)
+        if not force and previous is not None and previous == same:
+            return
+        self._docs[topic] = same
+        self._log(topic, json.dumps(doc).encode("utf-8"), now_ns)
+
+    def _publish_cloud(self, core: ServerCore, now_ns: int, *, force: bool) -> None:
+        mapped = core.counters.clouds_mapped
+        if not force and mapped == self._mapped_at_cloud:
+            return
+        budget = self._rates.max_share
+        if not force and budget is not None and time.perf_counter() < self._cloud_not_before_s:
+            self._stats.clouds_skipped_budget += 1
+            return
+        started = time.perf_counter()
+        m = core.map
+        voxels = m.occupied_voxels()
+        centres = ((voxels.astype(np.float64) + 0.5) * m.resolution).astype(np.float32)
+        rgb = self._fm.height_rgb(centres[:, 2])
+        message = self._fm.point_cloud(centres, rgb, core.frame_id, now_ns)
+        self._log(TOPIC_OCCUPIED_VOXELS, message, now_ns)
+        self._mapped_at_cloud = mapped
+        spent = time.perf_counter() - started
+        self._stats.cloud_seconds += spent
+        if budget is not None:
+            self._cloud_not_before_s = time.perf_counter() + spent * (1.0 / budget - 1.0)
+
+    # -------------------------------------------------------------------- close
+    def close(self) -> None:
+        """Stop the server and finish the MCAP file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._server is not None:
+            self._server.stop()
+        if self._writer is not None:
+            self._writer.close()
+        for sink in self._sinks:
+            sink.close()
+
+    def __enter__(self) -> LiveView:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -453,3 +453,43 @@ def test_without_foxglove_sdk_the_error_names_the_extra(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "install rolling-bonxai[viz]" in proc.stdout
     assert not (tmp_path / "x.mcap").exists()
+
+
+def _layout_panels() -> dict[str, Any]:
+    layout = Path(__file__).resolve().parents[2] / "docs" / "foxglove_layout.json"
+    doc: dict[str, Any] = json.loads(layout.read_text(encoding="utf-8"))
+    panels: dict[str, Any] = doc["configById"]
+
+    def leaves(node: Any) -> set[str]:
+        if isinstance(node, str):
+            return {node}
+        return leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(doc["layout"]) == set(panels)
+    return panels
+
+
+def test_layout_file_names_only_channels_and_fields_that_exist() -> None:
+    from rolling_bonxai.export import foxglove_messages as fm
+    from rolling_bonxai.pipeline.outputs import ChunkStatsOut, QuickStatsOut, RollingStateOut
+    from rolling_bonxai.pipeline.server import ServerCounters
+
+    panels = _layout_panels()
+    (three_d,) = (p for name, p in panels.items() if name.startswith("3D!"))
+    assert set(three_d["topics"]) == {TOPIC_OCCUPIED_VOXELS, TOPIC_CHUNK_MARKERS, TOPIC_TRAJECTORY}
+    assert three_d["topics"][TOPIC_OCCUPIED_VOXELS]["colorMode"] == "rgba-fields"
+    assert three_d["followTf"] == "sensor"  # LiveView's default sensor frame
+    fields = {
+        TOPIC_CHUNK_STATS: ChunkStatsOut,
+        TOPIC_QUICK_STATS: QuickStatsOut,
+        TOPIC_TRANSITION_STATE: RollingStateOut,
+        "/rolling_bonxai/server_counters": ServerCounters,
+    }
+    paths = [s["value"] for p in panels.values() for s in p.get("paths", [])]
+    paths += [p["topicPath"] for p in panels.values() if "topicPath" in p]
+    assert paths
+    for path in paths:
+        topic, _, field = path.partition(".")
+        assert topic in fields, path
+        if field:
+            assert field in fm.json_schema(fields[topic], "x")["properties"], path

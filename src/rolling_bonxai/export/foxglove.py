@@ -156,7 +156,7 @@ class ViewRates:
 
     map_hz: float = 1.0
     pose_hz: float = 10.0
-    max_share: float | None = 0.05
+    max_share: float | None = 0.02
 
     def __post_init__(self) -> None:
         if not (self.map_hz > 0.0 and self.pose_hz > 0.0):
@@ -260,6 +260,41 @@ class _Latch:
         return None
 
 
+class _Path:
+    """The sensor's path for the viewer, bounded in size.
+
+    Points lie at least ``spacing_m`` apart; past ``2 * max_points`` every other point is
+    dropped, so the whole drive stays drawn at a coarser spacing.
+    """
+
+    def __init__(self, max_points: int, spacing_m: float) -> None:
+        self._max = max(2, max_points)
+        self._spacing_sq = spacing_m * spacing_m
+        self._points: list[tuple[float, float, float]] = []
+        self.changed = False
+
+    @property
+    def size(self) -> int:
+        return len(self._points)
+
+    def add(self, x: float, y: float, z: float) -> None:
+        if self._points:
+            px, py, pz = self._points[-1]
+            if (x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2 < self._spacing_sq:
+                return
+        self._points.append((x, y, z))
+        if len(self._points) > 2 * self._max:
+            last = self._points[-1]
+            self._points = self._points[::2]
+            if self._points[-1] != last:
+                self._points.append(last)
+        self.changed = True
+
+    def positions(self) -> NDArray[np.float64]:
+        """(K, 3) float64 positions, map frame, metres."""
+        return np.asarray(self._points, dtype=np.float64).reshape(-1, 3)
+
+
 def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
     return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
 
@@ -278,6 +313,8 @@ class LiveView:
         rates: Publication rates and the point cloud's wall-time budget.
         sensor_frame_id: Name of the sensor frame in ``/tf`` (child of the map frame).
         trajectory_points: The path is thinned to at most this many points per message.
+        trajectory_spacing_m: A sensor position is added to the path when it lies at least
+            this far from the previous one, metres.
 
     Raises:
         MissingExtraError: if foxglove-sdk is not installed.
@@ -293,6 +330,7 @@ class LiveView:
         rates: ViewRates | None = None,
         sensor_frame_id: str = "sensor",
         trajectory_points: int = 2000,
+        trajectory_spacing_m: float = 0.1,
     ) -> None:
         if server is None and mcap_path is None:
             raise ValueError("LiveView needs a server address, an MCAP path or both")
@@ -315,9 +353,10 @@ class LiveView:
         self._pose_ns: int | None = None
         self._cloud_not_before_s = 0.0
         self._mapped_at_cloud: int | None = None
-        self._boxes: tuple[Any, ...] | None = None
-        self._trajectory_len = -1
-        self._pose: NDArray[np.float64] | None = None
+        self._chunk_layout: tuple[tuple[Any, ...], ...] | None = None
+        self._path = _Path(trajectory_points, trajectory_spacing_m)
+        self._mapped_at_path: int | None = None
+        self._pose: bytes | None = None
         self._docs: dict[str, dict[str, Any]] = {}
         try:
             if server is not None:
@@ -397,6 +436,7 @@ class LiveView:
             return
         started = time.perf_counter()
         self._stats.updates += 1
+        self._track_path(core)
         if _fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):
             self._pose_ns = now_ns
             self._publish_pose(core, now_ns, force=False)
@@ -410,6 +450,7 @@ class LiveView:
         if self._closed:
             return
         started = time.perf_counter()
+        self._track_path(core)
         self._publish_pose(core, now_ns, force=True)
         self._publish_map(core, now_ns, force=True)
         self._stats.seconds += time.perf_counter() - started
@@ -420,30 +461,38 @@ class LiveView:
         self._latch.keep(topic, message, now_ns)
         self._stats.count(topic)
 
+    def _track_path(self, core: ServerCore) -> None:
+        mapped = core.counters.clouds_mapped
+        pose = core.last_pose
+        if mapped == self._mapped_at_path or pose is None:
+            return
+        self._mapped_at_path = mapped
+        self._path.add(float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3]))
+
     def _publish_pose(self, core: ServerCore, now_ns: int, *, force: bool) -> None:
         pose = core.last_pose
-        if pose is None or (
-            not force and self._pose is not None and np.array_equal(pose, self._pose)
-        ):
+        if pose is None:
             return
-        self._pose = np.array(pose, dtype=np.float64)
-        message = self._fm.sensor_transform(
-            self._pose, core.frame_id, self._sensor_frame_id, now_ns
-        )
+        raw = pose.tobytes()
+        if not force and raw == self._pose:
+            return
+        self._pose = raw
+        message = self._fm.sensor_transform(pose, core.frame_id, self._sensor_frame_id, now_ns)
         self._log(TOPIC_TF, message, now_ns)
 
     def _publish_map(self, core: ServerCore, now_ns: int, *, force: bool) -> None:
         self._publish_cloud(core, now_ns, force=force)
-        markers = core.chunk_markers(now_ns)
-        if force or markers.boxes != self._boxes:
-            self._boxes = markers.boxes
+        m = core.map
+        layout = (tuple(m.active_chunks()), tuple(m.dirty_chunks()), tuple(m.pending_chunks()))
+        if force or layout != self._chunk_layout:
+            self._chunk_layout = layout
+            markers = core.chunk_markers(now_ns)
             self._log(TOPIC_CHUNK_MARKERS, self._fm.chunk_scene(markers), now_ns)
-        positions = core.trajectory()
-        if positions.shape[0] and (force or positions.shape[0] != self._trajectory_len):
-            self._trajectory_len = positions.shape[0]
+        if self._path.changed or (force and self._path.size):
             scene = self._fm.trajectory_scene(
-                positions, core.frame_id, now_ns, max_points=self._trajectory_points
+                self._path.positions(), core.frame_id, now_ns, max_points=self._trajectory_points
             )
+            self._path.changed = False
             self._log(TOPIC_TRAJECTORY, scene, now_ns)
         values: dict[str, Any] = {
             TOPIC_CHUNK_STATS: core.chunk_stats(now_ns),

@@ -80,6 +80,20 @@ _RAMP_RGB: Final = np.array(
 )
 
 
+_LUT_SIZE: Final = 1024
+
+
+def _height_lut() -> NDArray[np.uint8]:
+    t = np.linspace(0.0, 1.0, _LUT_SIZE)
+    lut = np.zeros((_LUT_SIZE, 3), dtype=np.uint8)
+    for channel in range(3):
+        lut[:, channel] = np.rint(np.interp(t, _RAMP_POS, _RAMP_RGB[:, channel]))
+    return lut
+
+
+_HEIGHT_LUT: Final = _height_lut()
+
+
 def timestamp(stamp_ns: int) -> Timestamp:
     """A Foxglove timestamp from int ns (negative stamps are clamped to 0)."""
     stamp = max(int(stamp_ns), 0)
@@ -102,9 +116,8 @@ def height_rgb(z_m: NDArray[Any]) -> NDArray[np.uint8]:
         lo, hi = float(z.min()), float(z.max())
         if hi > lo:
             t = (z - lo) / (hi - lo)
-    out = np.zeros((z.shape[0], 3), dtype=np.uint8)
-    for channel in range(3):
-        out[:, channel] = np.rint(np.interp(t, _RAMP_POS, _RAMP_RGB[:, channel]))
+    levels = np.rint(np.clip(t, 0.0, 1.0) * (_LUT_SIZE - 1)).astype(np.intp)
+    out: NDArray[np.uint8] = _HEIGHT_LUT[levels]
     return out
 
 
@@ -247,8 +260,9 @@ def trajectory_scene(
 
 def quaternion_from_rotation(rotation: NDArray[Any]) -> tuple[float, float, float, float]:
     """Unit quaternion ``(x, y, z, w)`` of a (3, 3) rotation matrix (``w >= 0``)."""
-    m = np.asarray(rotation, dtype=np.float64)
-    trace = float(m[0, 0] + m[1, 1] + m[2, 2])
+    r = np.asarray(rotation, dtype=np.float64)[:3, :3].tolist()  # floats: cheap to index
+    m = _Rows(r)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
     if trace > 0.0:
         s = 2.0 * math.sqrt(trace + 1.0)
         q = (
@@ -266,10 +280,22 @@ def quaternion_from_rotation(rotation: NDArray[Any]) -> tuple[float, float, floa
     else:
         s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    norm = math.sqrt(sum(float(c) * float(c) for c in q))
-    sign = -1.0 if q[3] < 0.0 else 1.0
-    x, y, z, w = (sign * float(c) / norm for c in q)
-    return x, y, z, w
+    norm = math.sqrt(sum(c * c for c in q))
+    if q[3] < 0.0:
+        norm = -norm
+    return q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
+
+
+class _Rows:
+    """``m[i, j]`` over nested lists of floats (numpy scalar indexing is slow)."""
+
+    __slots__ = ("_rows",)
+
+    def __init__(self, rows: list[list[float]]) -> None:
+        self._rows = rows
+
+    def __getitem__(self, index: tuple[int, int]) -> float:
+        return self._rows[index[0]][index[1]]
 
 
 def sensor_transform(

@@ -493,3 +493,32 @@ def test_layout_file_names_only_channels_and_fields_that_exist() -> None:
         assert topic in fields, path
         if field:
             assert field in fm.json_schema(fields[topic], "x")["properties"], path
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["demo", "--foxglove"], ["demo", "--foxglove", "127.0.0.1:8765"]),
+        (
+            ["demo", "--foxglove", "--out", "x"],
+            ["demo", "--foxglove", "127.0.0.1:8765", "--out", "x"],
+        ),
+        (
+            ["replay", "--foxglove", "run.bag"],
+            ["replay", "--foxglove", "127.0.0.1:8765", "run.bag"],
+        ),
+        (["demo", "--foxglove", ":9000"], ["demo", "--foxglove", ":9000"]),
+        (["demo", "--foxglove", "0.0.0.0:8765"], ["demo", "--foxglove", "0.0.0.0:8765"]),
+        (["demo", "--foxglove", "10.0.0.2"], ["demo", "--foxglove", "10.0.0.2"]),
+        (["demo", "--foxglove", "[::1]:8765"], ["demo", "--foxglove", "[::1]:8765"]),
+        (["demo", "--foxglove=h:1"], ["demo", "--foxglove=h:1"]),
+        (["demo", "--", "--foxglove"], ["demo", "--", "--foxglove"]),
+        (["demo"], ["demo"]),
+    ],
+)
+def test_with_default_endpoint(argv: list[str], expected: list[str]) -> None:
+    from rolling_bonxai.export.foxglove import with_default_endpoint
+
+    before = list(argv)
+    assert with_default_endpoint(argv) == expected
+    assert argv == before

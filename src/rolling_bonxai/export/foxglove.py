@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -68,6 +69,7 @@ __all__ = [
     "ViewStats",
     "parse_endpoint",
     "require_foxglove",
+    "with_default_endpoint",
 ]
 
 log = logging.getLogger(__name__)
@@ -140,6 +142,42 @@ def parse_endpoint(text: str | None) -> tuple[str, int]:
     if not 0 <= port <= 65535:
         raise ValueError(f"bad address {text!r}: port {port} is not in [0, 65535]")
     return host, port
+
+
+_ADDRESS_RE: Final = re.compile(
+    r"^(\[[0-9A-Fa-f:.]+\](:\d+)?|[\w.\-]*:\d+|\d{1,3}(\.\d{1,3}){3}|localhost)$"
+)
+
+
+def with_default_endpoint(
+    argv: list[str], option: str = "--foxglove", default: str = DEFAULT_ENDPOINT
+) -> list[str]:
+    """Give a bare ``--foxglove`` its default address, so ``--foxglove [HOST:PORT]`` works.
+
+    typer options cannot take an optional value; the CLI passes ``sys.argv[1:]`` through
+    this first. The next word counts as the address only if it looks like one (``HOST:PORT``,
+    ``:PORT``, ``[v6]:PORT``, an IPv4 address or ``localhost``); otherwise (another option, a
+    bag path, nothing) ``default`` is inserted.
+
+    Args:
+        argv: Command-line words without the program name.
+        option: The option that takes an optional address.
+        default: Address used when none is given.
+
+    Returns:
+        A new list; ``argv`` is not changed.
+    """
+    out: list[str] = []
+    for i, word in enumerate(argv):
+        out.append(word)
+        if word == "--":
+            out.extend(argv[i + 1 :])
+            break
+        if word == option:
+            following = argv[i + 1] if i + 1 < len(argv) else None
+            if following is None or not _ADDRESS_RE.match(following):
+                out.append(default)
+    return out
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,10 @@ default parameters apart from the options below):
    serving on 127.0.0.1 (any free port) to a headless WebSocket client in another process that
    subscribes to every channel and reads everything, and recording the same channels to MCAP.
 
-Reported: the time spent inside `update` as a share of the time spent mapping (target < 5 %),
+Reported: the time spent inside `update` as a share of the time spent mapping (target < 5 %):
+`LiveView.stats.seconds` against `ServerCounters.insert_s`, both wall time on the mapping
+thread. Also the extra CPU time of the whole process with the view (its SDK threads included:
+WebSocket sending, MCAP compression) over the run without it (`time.process_time`),
 the cost of one point cloud against its size, and the median insert time of both runs (the
 SDK's own threads share the two cores).
 """
@@ -127,18 +130,24 @@ def run(args: argparse.Namespace, scans: list[Frame], with_view: bool) -> dict[s
     root = Path(tempfile.mkdtemp(prefix="bench-viz-"))
     mcap = root / "view.mcap"
     insert_ms: list[float] = []
+    map_cpu_s = view_cpu_s = 0.0
     result: dict[str, Any] = {}
     with make_core(make_params(root / "chunks", args)) as core:
         view = LiveView(server="127.0.0.1:0", mcap_path=mcap) if with_view else None
         viewer = Viewer(view.url or "", len(VIEW_TOPICS)) if view is not None else None
         started = time.perf_counter()
+        cpu_started = time.process_time()
         for frame in scans:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             core.on_frame(frame)
+            c1 = time.thread_time()
             insert_ms.append(1e3 * (time.perf_counter() - t0))
+            map_cpu_s += c1 - c0
             if view is not None:
                 view.update(core, frame.stamp_ns)
+                view_cpu_s += time.thread_time() - c1
         wall = time.perf_counter() - started
+        process_cpu_s = time.process_time() - cpu_started
         mapping_s = core.counters.insert_s
         result["occupied_voxels_end"] = int(core.map.occupied_voxels().shape[0])
         if view is not None and viewer is not None:
@@ -150,6 +159,7 @@ def run(args: argparse.Namespace, scans: list[Frame], with_view: bool) -> dict[s
             result.update(
                 view_s=stats.seconds,
                 view_share_of_mapping=stats.seconds / mapping_s,
+                view_thread_cpu_s=view_cpu_s,
                 cloud_s=stats.cloud_seconds,
                 clouds=clouds,
                 clouds_held_back_by_budget=stats.clouds_skipped_budget,
@@ -164,6 +174,8 @@ def run(args: argparse.Namespace, scans: list[Frame], with_view: bool) -> dict[s
         scans=len(scans),
         wall_s=wall,
         mapping_s=mapping_s,
+        mapping_thread_cpu_s=map_cpu_s,
+        process_cpu_s=process_cpu_s,
         median_insert_ms=statistics.median(insert_ms),
     )
     return result
@@ -224,6 +236,7 @@ def main() -> None:
         "mapping_only": plain,
         "mapping_with_view": viewed,
         "insert_slowdown": viewed["median_insert_ms"] / plain["median_insert_ms"],
+        "extra_process_cpu_share": viewed["process_cpu_s"] / plain["process_cpu_s"] - 1.0,
     }
     if not args.quick:
         doc["cloud_cost"] = cloud_cost(args, scans)

@@ -10,7 +10,7 @@ default parameters apart from the options below):
 
 1. **mapping only**;
 2. **mapping + LiveView**: after every scan `LiveView.update(core, stamp)` with the default
-   `ViewRates` (map 1 Hz, pose 10 Hz, 2 % wall-time budget for the cloud) on the scans' clock,
+   `ViewRates` (map 1 Hz, pose 10 Hz, 4 % wall-time budget for the whole view) on the scans' clock,
    serving on 127.0.0.1 (any free port) to a headless WebSocket client in another process that
    subscribes to every channel and reads everything, and recording the same channels to MCAP.
 

@@ -522,3 +522,23 @@ def test_with_default_endpoint(argv: list[str], expected: list[str]) -> None:
     before = list(argv)
     assert with_default_endpoint(argv) == expected
     assert argv == before
+
+
+def test_the_budget_bucket_counts_every_publication() -> None:
+    from rolling_bonxai.export.foxglove import _Bucket
+
+    bucket = _Bucket(0.04)
+    bucket.earn(100.0)
+    assert bucket.affords_cloud()  # the first cloud goes at once
+    bucket.cloud_cost_s = 0.2
+    bucket.spend(0.2 + 0.01)  # the cloud and the light channels
+    bucket.earn(101.0)  # one second later: 0.04 s earned, 0.17 s still owed
+    assert not bucket.affords_cloud()
+    bucket.earn(110.0)  # -0.17 + 0.04 * 9 = 0.19 s: not quite a cloud
+    assert bucket.tokens_s == pytest.approx(0.19)
+    assert not bucket.affords_cloud()
+    bucket.earn(111.0)
+    assert bucket.affords_cloud()
+    bucket.earn(1000.0)  # idle time buys no burst
+    assert bucket.tokens_s == pytest.approx(0.4)
+    assert _Bucket(None).affords_cloud()

@@ -16,12 +16,14 @@ topic                                     schema                      when
 ``/rolling_bonxai/server_counters``       JSON                        map rate, changed
 ========================================  ==========================  ======================
 
-Rates follow the caller's clock (``now_ns``: wall time live, bag time offline). The point
-cloud, the one heavy message, also keeps to a share of the wall time (``max_share``): after a
-cloud that took ``t`` seconds to build and send, the next one waits ``t / max_share``, so a
-big map never stalls mapping. A viewer that connects late gets the latest message of each
-channel when it subscribes (a latch per topic, for the WebSocket only: the MCAP file gets
-each message once). The WebSocket and the MCAP file are two separate Foxglove contexts.
+Rates follow the caller's clock (``now_ns``: wall time live, bag time offline). The view as
+a whole keeps to a share of the wall time (``max_share``, a token bucket): every publication
+spends the wall time it took, time earns ``max_share`` seconds per second, and the point
+cloud, the one heavy message, is only built when the bucket holds what the last cloud cost.
+A big map is refreshed less often; it never stalls mapping. A viewer that connects late gets
+the latest message of each channel when it subscribes (a latch per topic, for the WebSocket
+only: the MCAP file gets each message once). The WebSocket and the MCAP file are two
+separate Foxglove contexts.
 
 ``foxglove-sdk`` is the ``viz`` extra, imported when a :class:`LiveView` is created.
 """
@@ -188,13 +190,14 @@ class ViewRates:
         map_hz: Occupied voxels, chunk boxes, trajectory and statistics, Hz (> 0); each is
             sent only when it changed since the last time.
         pose_hz: Sensor pose (``/tf``), Hz (> 0); sent when the pose moved.
-        max_share: Share of wall time the point cloud may take (in (0, 1]); None: no
-            budget, the cloud follows ``map_hz`` alone (deterministic recordings).
+        max_share: Share of wall time the whole view may take (in (0, 1]): the point cloud
+            is held back while the view is over it. None: no budget, the cloud follows
+            ``map_hz`` alone (deterministic recordings).
     """
 
     map_hz: float = 1.0
     pose_hz: float = 10.0
-    max_share: float | None = 0.02
+    max_share: float | None = 0.04
 
     def __post_init__(self) -> None:
         if not (self.map_hz > 0.0 and self.pose_hz > 0.0):
@@ -333,6 +336,31 @@ class _Path:
         return np.asarray(self._points, dtype=np.float64).reshape(-1, 3)
 
 
+class _Bucket:
+    """Wall-time budget of the view: ``share`` seconds earned per second, spent by publishing.
+
+    Holds at most enough for two clouds (or 0.1 s), so idle time does not buy a burst.
+    """
+
+    def __init__(self, share: float | None) -> None:
+        self.share = share
+        self.tokens_s = 0.0
+        self.cloud_cost_s = 0.0
+        self._at_s: float | None = None
+
+    def earn(self, now_s: float) -> None:
+        if self.share is not None and self._at_s is not None:
+            cap = max(2.0 * self.cloud_cost_s, 0.1)
+            self.tokens_s = min(self.tokens_s + self.share * (now_s - self._at_s), cap)
+        self._at_s = now_s
+
+    def spend(self, seconds: float) -> None:
+        self.tokens_s -= seconds
+
+    def affords_cloud(self) -> bool:
+        return self.share is None or self.tokens_s >= self.cloud_cost_s
+
+
 def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
     return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
 
@@ -389,7 +417,7 @@ class LiveView:
         # change tracking
         self._map_ns: int | None = None
         self._pose_ns: int | None = None
-        self._cloud_not_before_s = 0.0
+        self._bucket = _Bucket(self._rates.max_share)
         self._mapped_at_cloud: int | None = None
         self._chunk_layout: tuple[tuple[Any, ...], ...] | None = None
         self._path = _Path(trajectory_points, trajectory_spacing_m)
@@ -473,6 +501,7 @@ class LiveView:
         if self._closed:
             return
         started = time.perf_counter()
+        self._bucket.earn(started)
         self._stats.updates += 1
         self._track_path(core)
         if _fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):
@@ -481,7 +510,9 @@ class LiveView:
         if _fired(self._map_ns, now_ns, round(1e9 / self._rates.map_hz)):
             self._map_ns = now_ns
             self._publish_map(core, now_ns, force=False)
-        self._stats.seconds += time.perf_counter() - started
+        spent = time.perf_counter() - started
+        self._bucket.spend(spent)
+        self._stats.seconds += spent
 
     def publish_all(self, core: ServerCore, now_ns: int) -> None:
         """Publish every channel now, changed or not, ignoring rates and the budget."""
@@ -491,7 +522,9 @@ class LiveView:
         self._track_path(core)
         self._publish_pose(core, now_ns, force=True)
         self._publish_map(core, now_ns, force=True)
-        self._stats.seconds += time.perf_counter() - started
+        spent = time.perf_counter() - started
+        self._bucket.spend(spent)
+        self._stats.seconds += spent
 
     def _log(self, topic: str, message: Any, now_ns: int) -> None:
         for sink in self._sinks:
@@ -555,8 +588,7 @@ class LiveView:
         mapped = core.counters.clouds_mapped
         if not force and mapped == self._mapped_at_cloud:
             return
-        budget = self._rates.max_share
-        if not force and budget is not None and time.perf_counter() < self._cloud_not_before_s:
+        if not force and not self._bucket.affords_cloud():
             self._stats.clouds_skipped_budget += 1
             return
         started = time.perf_counter()
@@ -569,8 +601,7 @@ class LiveView:
         self._mapped_at_cloud = mapped
         spent = time.perf_counter() - started
         self._stats.cloud_seconds += spent
-        if budget is not None:
-            self._cloud_not_before_s = time.perf_counter() + spent * (1.0 / budget - 1.0)
+        self._bucket.cloud_cost_s = spent
 
     # -------------------------------------------------------------------- close
     def close(self) -> None:

@@ -1,7 +1,7 @@
 """What the live view costs the mapping loop, at the default rates.
 
 Usage:
-    .venv/bin/python benchmarks/bench_viz.py                   # 600 scans (1 m apart), 16x1024
+    .venv/bin/python benchmarks/bench_viz.py                   # 600 scans, 16x1024 lidar
     .venv/bin/python benchmarks/bench_viz.py --scans 200 --cols 512 --quick
 
 The first ``--scans`` scans of a synthetic city drive (`sim.city_world`, `sim.city_path`, one
@@ -10,9 +10,10 @@ default parameters apart from the options below):
 
 1. **mapping only**;
 2. **mapping + LiveView**: after every scan `LiveView.update(core, stamp)` with the default
-   `ViewRates` (map 1 Hz, pose 10 Hz, 4 % wall-time budget for the whole view) on the scans' clock,
-   serving on 127.0.0.1 (any free port) to a headless WebSocket client in another process that
-   subscribes to every channel and reads everything, and recording the same channels to MCAP.
+   `ViewRates` (map 1 Hz and pose 10 Hz on the scans' clock, the whole view within 4 % of the
+   mapping time), serving on 127.0.0.1 (any free port) to a headless WebSocket client in
+   another process that subscribes to every channel and reads everything, and recording the
+   same channels to MCAP.
 
 Reported: the time spent inside `update` as a share of the time spent mapping (target < 5 %):
 `LiveView.stats.seconds` against `ServerCounters.insert_s`, both wall time on the mapping

@@ -350,7 +350,7 @@ def test_nothing_is_resent_while_the_map_stands_still(scene: Scene, tmp_path: Pa
         assert view.stats.updates == 8
 
 
-def test_the_wall_time_budget_holds_back_clouds(scene: Scene, tmp_path: Path) -> None:
+def test_the_time_budget_holds_back_clouds(scene: Scene, tmp_path: Path) -> None:
     rates = ViewRates(map_hz=10.0, pose_hz=10.0, max_share=1e-9)
     with (
         _core(None) as core,
@@ -528,17 +528,17 @@ def test_the_budget_bucket_counts_every_publication() -> None:
     from rolling_bonxai.export.foxglove import _Bucket
 
     bucket = _Bucket(0.04)
-    bucket.earn(100.0)
+    bucket.earn(100.0)  # mapping time so far, seconds
     assert bucket.affords_cloud()  # the first cloud goes at once
     bucket.cloud_cost_s = 0.2
     bucket.spend(0.2 + 0.01)  # the cloud and the light channels
-    bucket.earn(101.0)  # one second later: 0.04 s earned, 0.17 s still owed
+    bucket.earn(101.0)  # one second of mapping later: 0.04 s earned, 0.17 s still owed
     assert not bucket.affords_cloud()
     bucket.earn(110.0)  # -0.17 + 0.04 * 9 = 0.19 s: not quite a cloud
     assert bucket.tokens_s == pytest.approx(0.19)
     assert not bucket.affords_cloud()
     bucket.earn(111.0)
     assert bucket.affords_cloud()
-    bucket.earn(1000.0)  # idle time buys no burst
+    bucket.earn(1000.0)  # a long run buys no burst
     assert bucket.tokens_s == pytest.approx(0.4)
     assert _Bucket(None).affords_cloud()

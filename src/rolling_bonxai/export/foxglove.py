@@ -17,9 +17,10 @@ topic                                     schema                      when
 ========================================  ==========================  ======================
 
 Rates follow the caller's clock (``now_ns``: wall time live, bag time offline). The view as
-a whole keeps to a share of the wall time (``max_share``, a token bucket): every publication
-spends the wall time it took, time earns ``max_share`` seconds per second, and the point
-cloud, the one heavy message, is only built when the bucket holds what the last cloud cost.
+a whole keeps to a share of the mapping time (``max_share``, a token bucket): every
+publication spends the wall time it took, each second spent inserting clouds
+(``ServerCounters.insert_s``) earns ``max_share`` seconds, and the point cloud, the one heavy
+message, is only built when the bucket holds what the last cloud cost.
 A big map is refreshed less often; it never stalls mapping. A viewer that connects late gets
 the latest message of each channel when it subscribes (a latch per topic, for the WebSocket
 only: the MCAP file gets each message once). The WebSocket and the MCAP file are two
@@ -190,9 +191,9 @@ class ViewRates:
         map_hz: Occupied voxels, chunk boxes, trajectory and statistics, Hz (> 0); each is
             sent only when it changed since the last time.
         pose_hz: Sensor pose (``/tf``), Hz (> 0); sent when the pose moved.
-        max_share: Share of wall time the whole view may take (in (0, 1]): the point cloud
-            is held back while the view is over it. None: no budget, the cloud follows
-            ``map_hz`` alone (deterministic recordings).
+        max_share: Share of the mapping time (inserts) the whole view may take, in (0, 1]:
+            the point cloud is held back while the view is over it. None: no budget, the
+            cloud follows ``map_hz`` alone (deterministic recordings).
     """
 
     map_hz: float = 1.0
@@ -213,7 +214,7 @@ class ViewStats:
     Attributes:
         updates: Calls of :meth:`LiveView.update`.
         messages: Messages logged per topic (each counted once, however many sinks).
-        clouds_skipped_budget: Point clouds held back by the wall-time budget.
+        clouds_skipped_budget: Point clouds held back by the time budget.
         resent_on_subscribe: Latched messages re-sent to late subscribers.
         seconds: Wall time spent inside ``update`` / ``publish_all``, seconds.
         cloud_seconds: Of which building and logging point clouds, seconds.
@@ -337,9 +338,9 @@ class _Path:
 
 
 class _Bucket:
-    """Wall-time budget of the view: ``share`` seconds earned per second, spent by publishing.
+    """Time budget of the view: ``share`` s earned per second of mapping, spent publishing.
 
-    Holds at most enough for two clouds (or 0.1 s), so idle time does not buy a burst.
+    Holds at most enough for two clouds (or 0.1 s), so a long run does not buy a burst.
     """
 
     def __init__(self, share: float | None) -> None:
@@ -348,11 +349,13 @@ class _Bucket:
         self.cloud_cost_s = 0.0
         self._at_s: float | None = None
 
-    def earn(self, now_s: float) -> None:
+    def earn(self, mapping_s: float) -> None:
+        """Earn from the mapping time since the last call (``mapping_s``: running total)."""
         if self.share is not None and self._at_s is not None:
             cap = max(2.0 * self.cloud_cost_s, 0.1)
-            self.tokens_s = min(self.tokens_s + self.share * (now_s - self._at_s), cap)
-        self._at_s = now_s
+            earned = self.share * max(mapping_s - self._at_s, 0.0)
+            self.tokens_s = min(self.tokens_s + earned, cap)
+        self._at_s = mapping_s
 
     def spend(self, seconds: float) -> None:
         self.tokens_s -= seconds
@@ -376,7 +379,7 @@ class LiveView:
         server: ``HOST:PORT`` to serve on (127.0.0.1:8765 by default; port 0 picks a free
             one, see :attr:`port`), or None for no live server.
         mcap_path: MCAP file to record the same channels into (overwritten), or None.
-        rates: Publication rates and the point cloud's wall-time budget.
+        rates: Publication rates and the view's time budget.
         sensor_frame_id: Name of the sensor frame in ``/tf`` (child of the map frame).
         trajectory_points: The path is thinned to at most this many points per message.
         trajectory_spacing_m: A sensor position is added to the path when it lies at least
@@ -501,7 +504,7 @@ class LiveView:
         if self._closed:
             return
         started = time.perf_counter()
-        self._bucket.earn(started)
+        self._bucket.earn(core.counters.insert_s)
         self._stats.updates += 1
         self._track_path(core)
         if _fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):

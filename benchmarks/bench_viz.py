@@ -1,7 +1,7 @@
 """What the live view costs the mapping loop, at the default rates.
 
 Usage:
-    .venv/bin/python benchmarks/bench_viz.py                   # 600 scans, 16x1024 lidar
+    .venv/bin/python benchmarks/bench_viz.py                   # 300 scans, 16x1024 lidar
     .venv/bin/python benchmarks/bench_viz.py --scans 200 --cols 512 --quick
 
 The first ``--scans`` scans of a synthetic city drive (`sim.city_world`, `sim.city_path`, one
@@ -217,7 +217,7 @@ def main() -> None:
     parser.add_argument("--chunk-size", type=float, default=6.4)
     parser.add_argument("--max-range", type=float, default=30.0)
     parser.add_argument("--quick", action="store_true", help="skip the cloud-size sweep")
-    parser.add_argument("--scans", type=int, default=600, help="scans of the drive to map")
+    parser.add_argument("--scans", type=int, default=300, help="scans of the drive to map")
     parser.add_argument("--output", type=Path, default=None, help="also write JSON here")
     parser.add_argument("--viewer", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--channels", type=int, default=0, help=argparse.SUPPRESS)

@@ -148,14 +148,17 @@ def _infer_chunk_voxels(
     return int(np.median(candidates).round())
 
 
-def column_map(store_root: Path, threshold_logodds: int = 0, max_cells: int = 1500) -> ColumnMap:
+def column_map(
+    store_root: Path, threshold_logodds: int = 0, max_cells: tuple[int, int] = (1500, 1500)
+) -> ColumnMap:
     """Read every chunk file under ``store_root`` and reduce its occupied voxels to columns.
 
     Args:
         store_root: Chunk store folder (``<root>/<x>_<y>_<z>/<x>_<y>_<z>.chunk``).
         threshold_logodds: A cell is occupied when its log-odds is above this.
-        max_cells: The raster has at most this many cells along its longer side; the
-            cell grows past the voxel size to keep to it.
+        max_cells: (x, y): the raster has at most this many cells along x and y (about the
+            pixels it will be drawn on, so thin walls stay visible); the cell grows past the
+            voxel size to keep to it.
 
     Raises:
         StorageError: if ``store_root`` is not a folder.
@@ -196,8 +199,8 @@ def column_map(store_root: Path, threshold_logodds: int = 0, max_cells: int = 15
     zlo = (np.concatenate([c[1] for c in columns]) + 0.5) * resolution
     zhi = (np.concatenate([c[2] for c in columns]) + 0.5) * resolution
     lo_v, hi_v = xy.min(axis=0), xy.max(axis=0) + 1
-    span_m = float((hi_v - lo_v).max()) * resolution
-    cell = max(resolution, span_m / max_cells)
+    span_m = (hi_v - lo_v).astype(np.float64) * resolution
+    cell = max(resolution, span_m[0] / max(max_cells[0], 1), span_m[1] / max(max_cells[1], 1))
     origin = lo_v.astype(np.float64) * resolution
     ij = np.floor(((xy.astype(np.float64) + 0.5) * resolution - origin) / cell).astype(np.int64)
     width = int(ij[:, 0].max()) + 1
@@ -300,7 +303,9 @@ def draw_store_map(
     from matplotlib.colors import Normalize
     from matplotlib.patches import Patch
 
-    columns = column_map(Path(store_root), threshold_logodds)
+    # about one raster cell per pixel of the axes (the axes take 78 % x 85 % of the figure)
+    cells = (int(0.78 * size_px[0]), int(0.85 * size_px[1]))
+    columns = column_map(Path(store_root), threshold_logodds, max_cells=cells)
     ground = ground_levels(columns, ground_window_m)
     filled = ~np.isnan(columns.z_max_m)
     height_m = np.where(filled, columns.z_max_m - np.nan_to_num(ground), 0.0)

@@ -542,3 +542,18 @@ def test_the_budget_bucket_counts_every_publication() -> None:
     bucket.earn(1000.0)  # a long run buys no burst
     assert bucket.tokens_s == pytest.approx(0.4)
     assert _Bucket(None).affords_cloud()
+
+
+def test_the_path_stays_bounded_and_keeps_its_ends() -> None:
+    from rolling_bonxai.export.foxglove import _Path
+
+    path = _Path(max_points=50, spacing_m=0.5)
+    path.add(0.0, 0.0, 0.0)
+    path.add(0.1, 0.0, 0.0)  # closer than the spacing: left out
+    assert path.size == 1
+    for i in range(1, 1001):
+        path.add(float(i), 0.0, 0.0)
+    assert 50 <= path.size <= 100
+    xs = path.positions()[:, 0]
+    assert xs[0] == 0.0 and xs[-1] == 1000.0
+    assert np.all(np.diff(xs) > 0)

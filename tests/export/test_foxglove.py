@@ -517,7 +517,7 @@ def test_layout_file_names_only_channels_and_fields_that_exist() -> None:
     ],
 )
 def test_with_default_endpoint(argv: list[str], expected: list[str]) -> None:
-    from rolling_bonxai.export.foxglove import with_default_endpoint
+    from rolling_bonxai.export import with_default_endpoint
 
     before = list(argv)
     assert with_default_endpoint(argv) == expected
@@ -525,9 +525,9 @@ def test_with_default_endpoint(argv: list[str], expected: list[str]) -> None:
 
 
 def test_the_budget_bucket_counts_every_publication() -> None:
-    from rolling_bonxai.export.foxglove import _Bucket
+    from rolling_bonxai.export._view_state import Bucket
 
-    bucket = _Bucket(0.04)
+    bucket = Bucket(0.04)
     bucket.earn(100.0)  # mapping time so far, seconds
     assert bucket.affords_cloud()  # the first cloud goes at once
     bucket.cloud_cost_s = 0.2
@@ -541,13 +541,13 @@ def test_the_budget_bucket_counts_every_publication() -> None:
     assert bucket.affords_cloud()
     bucket.earn(1000.0)  # a long run buys no burst
     assert bucket.tokens_s == pytest.approx(0.4)
-    assert _Bucket(None).affords_cloud()
+    assert Bucket(None).affords_cloud()
 
 
 def test_the_path_stays_bounded_and_keeps_its_ends() -> None:
-    from rolling_bonxai.export.foxglove import _Path
+    from rolling_bonxai.export._view_state import SensorPath
 
-    path = _Path(max_points=50, spacing_m=0.5)
+    path = SensorPath(max_points=50, spacing_m=0.5)
     path.add(0.0, 0.0, 0.0)
     path.add(0.1, 0.0, 0.0)  # closer than the spacing: left out
     assert path.size == 1

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 import time
 from dataclasses import dataclass
@@ -42,9 +41,10 @@ from types import ModuleType, TracebackType
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from rolling_bonxai.errors import ViewerError
+from rolling_bonxai.export._view_state import Bucket, SensorPath
+from rolling_bonxai.export.endpoint import DEFAULT_ENDPOINT, parse_endpoint
 from rolling_bonxai.pipeline.outputs import (
     TOPIC_CHUNK_MARKERS,
     TOPIC_CHUNK_STATS,
@@ -61,7 +61,6 @@ if TYPE_CHECKING:
     from rolling_bonxai.pipeline.server import ServerCore
 
 __all__ = [
-    "DEFAULT_ENDPOINT",
     "JSON_TOPICS",
     "TOPIC_SERVER_COUNTERS",
     "TOPIC_TF",
@@ -70,14 +69,11 @@ __all__ = [
     "LiveView",
     "ViewRates",
     "ViewStats",
-    "parse_endpoint",
     "require_foxglove",
-    "with_default_endpoint",
 ]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT: Final = "127.0.0.1:8765"
 TOPIC_TRAJECTORY: Final = "/rolling_bonxai/trajectory"
 TOPIC_TF: Final = "/tf"
 TOPIC_SERVER_COUNTERS: Final = "/rolling_bonxai/server_counters"
@@ -113,74 +109,6 @@ def require_foxglove() -> ModuleType:
             "foxglove-sdk is not installed: install rolling-bonxai[viz] for --foxglove/--mcap"
         ) from err
     return foxglove
-
-
-def parse_endpoint(text: str | None) -> tuple[str, int]:
-    """Split ``HOST:PORT`` (``HOST``, ``:PORT``, ``[v6]:PORT``) with 127.0.0.1:8765 defaults.
-
-    Raises:
-        ValueError: if the port is not an integer in [0, 65535] (0 = any free port).
-    """
-    default_host, default_port = DEFAULT_ENDPOINT.split(":")
-    value = (text or "").strip()
-    if not value:
-        return default_host, int(default_port)
-    host, port_text = value, default_port
-    if value.startswith("["):
-        end = value.find("]")
-        if end < 0:
-            raise ValueError(f"bad address {text!r}: missing ']' after the IPv6 host")
-        host, rest = value[1:end], value[end + 1 :]
-        if rest:
-            if not rest.startswith(":"):
-                raise ValueError(f"bad address {text!r}: expected [HOST]:PORT")
-            port_text = rest[1:]
-    elif value.count(":") == 1:
-        host, port_text = value.split(":")
-    host = host or default_host
-    try:
-        port = int(port_text)
-    except ValueError:
-        raise ValueError(f"bad address {text!r}: port {port_text!r} is not an integer") from None
-    if not 0 <= port <= 65535:
-        raise ValueError(f"bad address {text!r}: port {port} is not in [0, 65535]")
-    return host, port
-
-
-_ADDRESS_RE: Final = re.compile(
-    r"^(\[[0-9A-Fa-f:.]+\](:\d+)?|[\w.\-]*:\d+|\d{1,3}(\.\d{1,3}){3}|localhost)$"
-)
-
-
-def with_default_endpoint(
-    argv: list[str], option: str = "--foxglove", default: str = DEFAULT_ENDPOINT
-) -> list[str]:
-    """Give a bare ``--foxglove`` its default address, so ``--foxglove [HOST:PORT]`` works.
-
-    typer options cannot take an optional value; the CLI passes ``sys.argv[1:]`` through
-    this first. The next word counts as the address only if it looks like one (``HOST:PORT``,
-    ``:PORT``, ``[v6]:PORT``, an IPv4 address or ``localhost``); otherwise (another option, a
-    bag path, nothing) ``default`` is inserted.
-
-    Args:
-        argv: Command-line words without the program name.
-        option: The option that takes an optional address.
-        default: Address used when none is given.
-
-    Returns:
-        A new list; ``argv`` is not changed.
-    """
-    out: list[str] = []
-    for i, word in enumerate(argv):
-        out.append(word)
-        if word == "--":
-            out.extend(argv[i + 1 :])
-            break
-        if word == option:
-            following = argv[i + 1] if i + 1 < len(argv) else None
-            if following is None or not _ADDRESS_RE.match(following):
-                out.append(default)
-    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -302,68 +230,6 @@ class _Latch:
         return None
 
 
-class _Path:
-    """The sensor's path for the viewer, bounded in size.
-
-    Points lie at least ``spacing_m`` apart; past ``2 * max_points`` every other point is
-    dropped, so the whole drive stays drawn at a coarser spacing.
-    """
-
-    def __init__(self, max_points: int, spacing_m: float) -> None:
-        self._max = max(2, max_points)
-        self._spacing_sq = spacing_m * spacing_m
-        self._points: list[tuple[float, float, float]] = []
-        self.changed = False
-
-    @property
-    def size(self) -> int:
-        return len(self._points)
-
-    def add(self, x: float, y: float, z: float) -> None:
-        if self._points:
-            px, py, pz = self._points[-1]
-            if (x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2 < self._spacing_sq:
-                return
-        self._points.append((x, y, z))
-        if len(self._points) > 2 * self._max:
-            last = self._points[-1]
-            self._points = self._points[::2]
-            if self._points[-1] != last:
-                self._points.append(last)
-        self.changed = True
-
-    def positions(self) -> NDArray[np.float64]:
-        """(K, 3) float64 positions, map frame, metres."""
-        return np.asarray(self._points, dtype=np.float64).reshape(-1, 3)
-
-
-class _Bucket:
-    """Time budget of the view: ``share`` s earned per second of mapping, spent publishing.
-
-    Holds at most enough for two clouds (or 0.1 s), so a long run does not buy a burst.
-    """
-
-    def __init__(self, share: float | None) -> None:
-        self.share = share
-        self.tokens_s = 0.0
-        self.cloud_cost_s = 0.0
-        self._at_s: float | None = None
-
-    def earn(self, mapping_s: float) -> None:
-        """Earn from the mapping time since the last call (``mapping_s``: running total)."""
-        if self.share is not None and self._at_s is not None:
-            cap = max(2.0 * self.cloud_cost_s, 0.1)
-            earned = self.share * max(mapping_s - self._at_s, 0.0)
-            self.tokens_s = min(self.tokens_s + earned, cap)
-        self._at_s = mapping_s
-
-    def spend(self, seconds: float) -> None:
-        self.tokens_s -= seconds
-
-    def affords_cloud(self) -> bool:
-        return self.share is None or self.tokens_s >= self.cloud_cost_s
-
-
 def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
     return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
 
@@ -420,10 +286,10 @@ class LiveView:
         # change tracking
         self._map_ns: int | None = None
         self._pose_ns: int | None = None
-        self._bucket = _Bucket(self._rates.max_share)
+        self._bucket = Bucket(self._rates.max_share)
         self._mapped_at_cloud: int | None = None
         self._chunk_layout: tuple[tuple[Any, ...], ...] | None = None
-        self._path = _Path(trajectory_points, trajectory_spacing_m)
+        self._path = SensorPath(trajectory_points, trajectory_spacing_m)
         self._mapped_at_path: int | None = None
         self._pose: bytes | None = None
         self._docs: dict[str, dict[str, Any]] = {}

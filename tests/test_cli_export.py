@@ -97,3 +97,13 @@ def test_import_cpp_moves_cells_and_prints_the_counts(tmp_path: Path) -> None:
     assert doc["cells_read"] == 20
     assert doc["cells_written"] == 20
     assert list(dst.glob("*/*.chunk"))
+
+
+def test_inspect_draws_a_png_of_the_store(tmp_path: Path) -> None:
+    root = tmp_path / "chunks"
+    _small_store(root)
+    png = tmp_path / "map.png"
+    result = runner.invoke(app, ["inspect", str(root), "--png", str(png)])
+    assert result.exit_code == 0, result.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert png.stat().st_size > 5_000

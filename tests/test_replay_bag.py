@@ -164,3 +164,21 @@ def test_cli_bad_cloud_stops_unless_skip_bad(tmp_path: Path) -> None:
     skipped = runner.invoke(app, ["replay", str(bag), "--skip-bad", "--quiet"])
     assert skipped.exit_code == 0, skipped.output
     assert "1" in skipped.output and "4 / 5" in skipped.output
+
+
+def test_cli_replay_records_the_viewer_channels_to_mcap(tmp_path: Path) -> None:
+    pytest.importorskip("foxglove")
+    from mcap.reader import make_reader
+
+    bag = write_bag(tmp_path / "in", make_scene(n_clouds=6, points=200), "ros2_mcap")
+    view = tmp_path / "view.mcap"
+    result = runner.invoke(app, ["replay", str(bag), "--mcap", str(view), "--quiet"])
+    assert result.exit_code == 0, result.output
+    with view.open("rb") as f:
+        reader = make_reader(f)
+        topics = {channel.topic for channel in reader.get_summary().channels.values()}  # type: ignore[union-attr]
+        counts: dict[str, int] = {}
+        for _, channel, _ in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert {"/rolling_bonxai/occupied_voxels", "/rolling_bonxai/chunk_markers", "/tf"} <= topics
+    assert counts["/rolling_bonxai/occupied_voxels"] >= 1

@@ -252,6 +252,48 @@ def _interrupted_message(console: Console, summary: RunSummary, code: int) -> No
 
 
 # --------------------------------------------------------------------------------------------
+# the live viewer
+
+FoxgloveOption = Annotated[
+    str | None,
+    typer.Option(
+        "--foxglove",
+        metavar="[HOST:PORT]",
+        help="Serve a live Foxglove view (WebSocket, no bridge needed) at HOST:PORT; a bare "
+        "--foxglove serves 127.0.0.1:8765 (never all interfaces unless asked). Needs "
+        "rolling-bonxai[viz].",
+    ),
+]
+McapOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--mcap",
+        help="Record the viewer's channels (map, chunk boxes, pose, stats) to this MCAP file "
+        "for Foxglove or Lichtblick. Needs rolling-bonxai[viz].",
+    ),
+]
+
+
+@contextmanager
+def _viewer(err: Console, foxglove: str | None, mcap: Path | None) -> Iterator[list[Any]]:
+    """The live view as a list of mapping-loop sinks (empty without --foxglove / --mcap)."""
+    if foxglove is None and mcap is None:
+        yield []
+        return
+    from rolling_bonxai.export import LiveView
+
+    view = LiveView(server=foxglove, mcap_path=mcap)
+    if foxglove is not None:
+        err.print(f"Foxglove: open a connection to {view.url}", highlight=False)
+    try:
+        yield [view]
+    finally:
+        view.close()
+        if mcap is not None:
+            err.print(f"wrote {mcap}", highlight=False)
+
+
+# --------------------------------------------------------------------------------------------
 # commands
 
 
@@ -289,6 +331,8 @@ def demo(
     revisit_check: Annotated[
         bool, typer.Option(help="Reload the saved map and compare the start area.")
     ] = True,
+    foxglove: FoxgloveOption = None,
+    mcap: McapOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Fly a simulated lidar 1.3 km through a city, saving chunks to disk; then check a revisit.
@@ -319,8 +363,10 @@ def demo(
             pictures=pictures,
             revisit_check=revisit_check,
         )
-        with _StopSignals() as stop:
-            result = _run_stoppable(err, stop, quiet, lambda **hooks: run_demo(config, **hooks))
+        with _StopSignals() as stop, _viewer(err, foxglove, mcap) as sinks:
+            result = _run_stoppable(
+                err, stop, quiet, lambda **hooks: run_demo(config, sinks=sinks, **hooks)
+            )
     summary = result.summary
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)
@@ -421,6 +467,8 @@ def replay(
         float | None,
         typer.Option(help="Mapping range, metres (sets sensor_model.max_range)."),
     ] = None,
+    foxglove: FoxgloveOption = None,
+    mcap: McapOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Map recorded data: a folder of PCD scans with KITTI poses, or ROS bags.
@@ -452,8 +500,10 @@ def replay(
             poses=poses.value,
             sensor_in_body_m=sensor_in_body,
         )
-        with _StopSignals() as stop:
-            result = _run_stoppable(err, stop, quiet, lambda **hooks: run_replay(config, **hooks))
+        with _StopSignals() as stop, _viewer(err, foxglove, mcap) as sinks:
+            result = _run_stoppable(
+                err, stop, quiet, lambda **hooks: run_replay(config, sinks=sinks, **hooks)
+            )
     summary = result.summary
     if summary.interrupted:
         _interrupted_message(console, summary, stop.exit_code)
@@ -535,6 +585,13 @@ def inspect(
     threshold: Annotated[
         float, typer.Option(help="Occupancy threshold as a probability (0.5 = log-odds 0).")
     ] = 0.5,
+    png: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also draw the map from above into this PNG: obstacles coloured by height, "
+            "the ground in grey, the chunk grid. Needs rolling-bonxai[plot]."
+        ),
+    ] = None,
 ) -> None:
     """Check a chunk folder without changing it: chunks, cells, sizes, resolution, integrity.
 
@@ -549,6 +606,13 @@ def inspect(
     console = _stdout()
     with _mapped_errors():
         report = inspect_chunks(folder, _threshold_logodds(threshold))
+        if png is not None:
+            from rolling_bonxai.export import draw_store_map
+
+            drawn = draw_store_map(folder, png, threshold_logodds=_threshold_logodds(threshold))
+            for note in drawn.notes:
+                _stderr().print(note, highlight=False)
+            _stderr().print(f"wrote {png}", highlight=False)
     doc = report.to_json()
     if as_json:
         sys.stdout.write(json.dumps(doc, indent=2) + "\n")
@@ -783,8 +847,13 @@ def main(argv: list[str] | None = None) -> int:
     Args:
         argv: Arguments without the program name (default: ``sys.argv[1:]``).
     """
+    from rolling_bonxai.export.endpoint import with_default_endpoint
+
     try:
-        app(args=argv, prog_name="rolling-bonxai")
+        app(
+            args=with_default_endpoint(sys.argv[1:] if argv is None else argv),
+            prog_name="rolling-bonxai",
+        )
     except SystemExit as exc:
         code = exc.code
         if code is None:

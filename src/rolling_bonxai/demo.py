@@ -21,7 +21,7 @@ import math
 import re
 import shutil
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -30,9 +30,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.config import RollingParams
-from rolling_bonxai.errors import ChunkFormatError, RollingBonxaiError
-from rolling_bonxai.folder_tools import chunk_files
+from rolling_bonxai.errors import MissingExtraError, RollingBonxaiError
 from rolling_bonxai.pipeline.run import (
+    OutputSink,
     Recorder,
     RunSummary,
     ScanReport,
@@ -67,7 +67,6 @@ DEMO_MARKER: Final = ".rolling-bonxai-demo"
 _DEMO_FILES: Final = ("summary.json", "map.png", "memory.png", "touched_chunks.txt")
 _KEY_RE: Final = re.compile(r"^(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))$")
 _QUARANTINE_DIR: Final = "_quarantine"
-_MAP_BIN_M: Final = 0.5  # cell of the top-down picture, metres
 
 Notify = Callable[[str], None]
 OnScan = Callable[["ScanReport"], None]
@@ -263,6 +262,7 @@ def run_demo(
     on_scan: OnScan | None = None,
     notify: Notify = _ignore,
     should_stop: ShouldStop = _never,
+    sinks: Sequence[OutputSink] = (),
 ) -> DemoResult:
     """Fly a simulated lidar through a city with persistence on, then check a revisit.
 
@@ -273,6 +273,7 @@ def run_demo(
         should_stop: Polled between scans; when it returns True the run stops cleanly (the
             map is closed, so every dirty chunk is saved) and the result is marked
             ``interrupted`` (no pictures, no revisit check).
+        sinks: Receive the server's outputs during the drive (a live viewer).
 
     Returns:
         The figures, the revisit check and the files written.
@@ -325,6 +326,7 @@ def run_demo(
         total_distance_m=float(distances[-1]),
         on_scan=on_scan,
         on_cloud=snapshot,
+        sinks=sinks,
         notify=notify,
         should_stop=should_stop,
     )
@@ -492,78 +494,34 @@ def _draw_pictures(
     notify: Notify,
 ) -> None:
     from rolling_bonxai import plots
+    from rolling_bonxai.export.pictures import draw_run_plots, draw_store_map
     from rolling_bonxai.rolling_map import occupancy_options
 
     try:
         plots.require_matplotlib()
-    except plots.MissingExtraError as err:
+    except MissingExtraError as err:
         result.notes.append(f"pictures skipped: {err}")
         notify(f"pictures skipped: {err}")
         return
     notify("drawing the saved map (reading every chunk file back)")
-    threshold = occupancy_options(params).threshold_logodds
-    heat, extent, unreadable = _top_down_histogram(config.store_dir, threshold)
-    if unreadable:
-        result.notes.append(f"{unreadable} chunk files could not be read for the picture")
     map_png = config.out_dir / "map.png"
-    plots.plot_saved_map(
-        heat,
-        extent,
-        positions[:, :2],
-        config.chunk_size_m,
+    drawn = draw_store_map(
+        config.store_dir,
         map_png,
-        title=f"saved map: occupied voxels per {_MAP_BIN_M:g} m column",
+        trajectory=positions,
+        chunk_size_m=config.chunk_size_m,
+        threshold_logodds=occupancy_options(params).threshold_logodds,
     )
+    result.notes.extend(drawn.notes)
     memory_png = config.out_dir / "memory.png"
-    plots.plot_memory(
+    draw_run_plots(
         np.asarray(recorder.distance_m),
+        np.asarray(recorder.insert_s),
         np.asarray(recorder.map_memory),
         np.asarray(recorder.rss),
         memory_png,
     )
     result.pictures.extend([map_png, memory_png])
-
-
-def _top_down_histogram(
-    store_dir: Path, threshold_logodds: int
-) -> tuple[NDArray[np.int64], tuple[float, float, float, float], int]:
-    """Occupied voxels per x, y column of every saved chunk.
-
-    Returns:
-        (H, W) counts (row = y), the (x0, x1, y0, y1) extent in metres, unreadable files.
-    """
-    from rolling_bonxai.grid.bonxai_format import decode_cells
-
-    xy: list[NDArray[np.int64]] = []
-    unreadable = 0
-    resolution = 0.0
-    for _, chunk_file in chunk_files(store_dir):
-        try:
-            cells = decode_cells(chunk_file.read_bytes(), source=str(chunk_file))
-        except (OSError, ChunkFormatError) as err:
-            log.warning("cannot read %s: %s", chunk_file, err)
-            unreadable += 1
-            continue
-        resolution = cells.resolution
-        occ = cells.voxels[cells.logodds > threshold_logodds]
-        if occ.shape[0]:
-            centres = (occ[:, :2].astype(np.float64) + 0.5) * resolution
-            xy.append(np.floor(centres / _MAP_BIN_M).astype(np.int64))
-    if not xy:
-        return np.zeros((1, 1), np.int64), (0.0, 1.0, 0.0, 1.0), unreadable
-    bins = np.concatenate(xy)
-    lo = bins.min(axis=0)
-    hi = bins.max(axis=0) + 1
-    shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
-    flat = (bins[:, 1] - lo[1]) * shape[1] + (bins[:, 0] - lo[0])
-    heat = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    extent = (
-        float(lo[0] * _MAP_BIN_M),
-        float(hi[0] * _MAP_BIN_M),
-        float(lo[1] * _MAP_BIN_M),
-        float(hi[1] * _MAP_BIN_M),
-    )
-    return heat, extent, unreadable
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:

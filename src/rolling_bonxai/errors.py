@@ -17,6 +17,7 @@ __all__ = [
     "StorageError",
     "StoreLockedError",
     "StoreMismatchError",
+    "ViewerError",
 ]
 
 
@@ -83,3 +84,7 @@ class StoreLockedError(StorageError):
 
 class StoreMismatchError(StorageError):
     """A chunk folder was made with another resolution or chunk size; names both values."""
+
+
+class ViewerError(RollingBonxaiError):
+    """The live viewer could not start (port taken, bad address) or record (MCAP file)."""

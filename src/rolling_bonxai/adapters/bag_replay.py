@@ -160,6 +160,9 @@ class BagOutputSink:
         for output in outputs:
             self._writer.write(topic_of(output), now_ns, output_message(output))
 
+    def finish(self, core: ServerCore, now_ns: int) -> None:
+        """Nothing more: the recording holds what the live node would have published."""
+
     @property
     def counts(self) -> dict[str, int]:
         """Messages written per topic."""

@@ -55,6 +55,10 @@ class OutputSink(Protocol):
         """Take the outputs that fell due at ``now_ns`` (the core is there to pull more)."""
         ...
 
+    def finish(self, core: ServerCore, now_ns: int) -> None:
+        """The run is over (the map is still open): write a final snapshot if wanted."""
+        ...
+
 
 def _ignore(_: str) -> None:
     return None
@@ -295,6 +299,7 @@ def run_mapping(
     interrupted = False
     warned_window = False
     tf_warned = 0
+    last_stamp_ns = 0
     try:
         with core:
             for item in source:
@@ -326,10 +331,13 @@ def run_mapping(
                         on_scan(recorder.report(core, source.total_frames, total_distance_m))
                 if on_cloud is not None:
                     on_cloud(item, result)
+                last_stamp_ns = item.stamp_ns
                 if sink_list:
                     due = core.outputs_due(item.stamp_ns)
                     for sink in sink_list:
                         sink.write_outputs(core, due, item.stamp_ns)
+            for sink in sink_list:
+                sink.finish(core, last_stamp_ns)
             if interrupted:
                 notify(f"stopping after {len(recorder.insert_s)} scans: saving every chunk")
     finally:

@@ -6,7 +6,7 @@ arguments to a function raise the built-in ``ValueError`` instead.
 
 from __future__ import annotations
 
-__all__ = ["ChunkFormatError", "ConfigError", "RollingBonxaiError", "StorageError"]
+__all__ = ["ChunkFormatError", "ConfigError", "RollingBonxaiError", "RosError", "StorageError"]
 
 
 class RollingBonxaiError(Exception):
@@ -23,3 +23,7 @@ class StorageError(RollingBonxaiError):
 
 class ChunkFormatError(StorageError):
     """A chunk or grid file/buffer that cannot be decoded (truncated, bad header, mismatch)."""
+
+
+class RosError(RollingBonxaiError):
+    """A ROS 2 front end cannot run (missing ``ros`` extra, DDS failure)."""

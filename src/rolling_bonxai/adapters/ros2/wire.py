@@ -68,7 +68,7 @@ def _typestore() -> Any:
     try:
         from rolling_bonxai.adapters.ros_interfaces import typestore
     except ImportError as err:  # rosbags missing
-        raise RosError("the ROS 2 type hashes need rosbags: install rolling-bonxai[ros]") from err
+        raise RosError(f"the ROS 2 type hashes need rosbags ({err}): install rolling-bonxai[ros]") from err
     return typestore()
 
 

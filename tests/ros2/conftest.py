@@ -81,7 +81,7 @@ class NetNs:
                 check=False,
             )
         except subprocess.TimeoutExpired as err:
-            pytest.fail(f"{argv} did not finish within {timeout_s} s; stderr:\n{err.stderr}")
+            pytest.fail(f"{argv} did not finish within {timeout_s} s; stderr:\n{err.stderr!r}")
 
     def scenario(self, script: str, config: dict[str, Any], work: Path, timeout_s: float) -> Any:
         """Run ``tests/ros2/<script>`` with ``config`` and return its JSON result."""
@@ -129,7 +129,9 @@ def peer_venv() -> Path:
 
 def _base_python() -> str:
     """The interpreter the project venv was made from (rclpy wheels are cp311)."""
-    base = Path(sys.base_prefix) / "bin" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    base = (
+        Path(sys.base_prefix) / "bin" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    )
     return str(base if base.exists() else sys.executable)
 
 

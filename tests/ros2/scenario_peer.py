@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from cyclonedds.idl import IdlStruct
 
 from rolling_bonxai.adapters.ros2 import idl
@@ -49,17 +48,17 @@ def _fields(sample: Any) -> dict[str, Any]:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(relativeCreated)6d %(name)s %(message)s"
+    )
     config = json.loads(Path(sys.argv[1]).read_text())
     work = Path(config["workdir"])
     n, points = int(config["n"]), int(config["points"])
     params = scene_params(Path(config["store"]) if config.get("store") else None)
     clouds = scene_clouds(n, points)
-    np.savez(
-        work / "clouds.npz",
-        stamps=np.array([s for _, s in clouds], dtype=np.int64),
-        **{f"cloud_{i}": pts for i, (pts, _) in enumerate(clouds)},
-    )
+    arrays: dict[str, Any] = {f"cloud_{i}": pts for i, (pts, _) in enumerate(clouds)}
+    arrays["stamps"] = np.array([s for _, s in clouds], dtype=np.int64)
+    np.savez(work / "clouds.npz", **arrays)
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.pub import DataWriter
     from cyclonedds.sub import DataReader
@@ -81,7 +80,9 @@ def main() -> None:
             (TOPIC_TRANSITION_STATE, idl.RollingState),
         )
     }
-    if not _wait(lambda: bool(tf.get_matched_subscriptions() and tf_static.get_matched_subscriptions()), 20.0):
+    if not _wait(
+        lambda: bool(tf.get_matched_subscriptions() and tf_static.get_matched_subscriptions()), 20.0
+    ):
         raise SystemExit("the node never subscribed to /tf and /tf_static")
     static, dynamic = tf_messages(n)
     tf_static.write(static)
@@ -100,6 +101,7 @@ def main() -> None:
         "out": str(work / "peer.json"),
     }
     (work / "peer_config.json").write_text(json.dumps(peer_config))
+    log.info("TF delivered; starting the peer")
     peer = subprocess.Popen(
         [config["peer_python"], config["peer_script"], str(work / "peer_config.json")],
         stdin=subprocess.PIPE,
@@ -116,6 +118,7 @@ def main() -> None:
         if words[:1] != ["sent"]:
             continue
         label = words[1]
+        log.info("peer sent %s", label)
         if label == "bad":
             ok = _wait(lambda: core_counters.bad_clouds >= 1, 3.0)
         elif label == "clean":
@@ -127,7 +130,9 @@ def main() -> None:
             ok = _wait(lambda want=want: core_counters.clouds_mapped >= want, 5.0)  # type: ignore[misc]
         peer.stdin.write("next\n" if ok else "again\n")
         peer.stdin.flush()
+    log.info("peer collecting")
     peer_rc = peer.wait(timeout=60)
+    log.info("peer exited with %s", peer_rc)
     with node.locked():
         dirty_after_clean = len(node.core.map.dirty_chunks())
     time.sleep(0.5)

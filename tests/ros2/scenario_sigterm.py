@@ -1,4 +1,4 @@
-"""Inside a network namespace: ``python -m rolling_bonxai.adapters.ros2`` fed over DDS, then SIGTERM.
+"""In a network namespace: ``python -m rolling_bonxai.adapters.ros2`` fed over DDS, then SIGTERM.
 
 A cyclonedds participant publishes the scene's TF and clouds (paced on the node's
 ``total_insertions``), then the node process gets SIGTERM. The result file holds its exit

@@ -73,7 +73,9 @@ def node_command(
     try:
         from rolling_bonxai.adapters.ros2.node import run_node
     except ImportError as err:
-        raise RosError(f"the live node needs cyclonedds ({err}): install rolling-bonxai[ros]") from err
+        raise RosError(
+            f"the live node needs cyclonedds ({err}): install rolling-bonxai[ros]"
+        ) from err
     stop = stop_event if stop_event is not None else threading.Event()
     received: list[int] = []
     previous: dict[int, Any] = {}
@@ -87,11 +89,11 @@ def node_command(
         stop.set()
 
     if stop_event is None:
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, handle)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[int(sig)] = signal.signal(sig, handle)
     try:
         run_node(params, stop, domain_id=domain_id)
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
     return 128 + received[0] if received else 0

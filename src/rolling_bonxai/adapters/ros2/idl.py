@@ -1,3 +1,5 @@
+# mypy: disable-error-code="call-arg"
+# (cyclonedds is untyped here: mypy cannot see IdlStruct's ``final=``/``typename=`` class keywords)
 """Cyclone DDS IDL classes for the ROS 2 (Jazzy) messages the node sends and receives.
 
 Each class carries the DDS type name ROS 2 uses (``pkg::msg::dds_::Type_``) and the exact
@@ -198,9 +200,7 @@ class PointCloud2(IdlStruct, final=True, typename="sensor_msgs::msg::dds_::Point
 
 
 @dataclass
-class CompressedImage(
-    IdlStruct, final=True, typename="sensor_msgs::msg::dds_::CompressedImage_"
-):
+class CompressedImage(IdlStruct, final=True, typename="sensor_msgs::msg::dds_::CompressedImage_"):
     """``sensor_msgs/CompressedImage`` (a member of Jazzy's Marker)."""
 
     header: Header = field(default_factory=Header)
@@ -274,9 +274,7 @@ class TFMessage(IdlStruct, final=True, typename="tf2_msgs::msg::dds_::TFMessage_
 
 # ------------------------------------------------------------------ visualization_msgs
 @dataclass
-class UVCoordinate(
-    IdlStruct, final=True, typename="visualization_msgs::msg::dds_::UVCoordinate_"
-):
+class UVCoordinate(IdlStruct, final=True, typename="visualization_msgs::msg::dds_::UVCoordinate_"):
     """``visualization_msgs/UVCoordinate``."""
 
     u: t.float32 = 0.0
@@ -402,9 +400,7 @@ class QuickOccupancyStats(
 
 
 @dataclass
-class RollingState(
-    IdlStruct, final=True, typename="rolling_bonxai_msgs::msg::dds_::RollingState_"
-):
+class RollingState(IdlStruct, final=True, typename="rolling_bonxai_msgs::msg::dds_::RollingState_"):
     """``rolling_bonxai_msgs/RollingState``: the transition manager state's name."""
 
     header: Header = field(default_factory=Header)

@@ -67,6 +67,7 @@ from rolling_bonxai.pipeline.server import ServerCore
 
 __all__ = [
     "DEFAULT_NODE_NAME",
+    "CloudMailbox",
     "NodeCounters",
     "RateLimitedLog",
     "RollingBonxaiNode",
@@ -155,8 +156,12 @@ class NodeCounters:
     latencies_ns: deque[int] = field(default_factory=lambda: deque(maxlen=_LATENCY_SAMPLES))
 
 
-class _Mailbox:
-    """One slot: the newest cloud wins."""
+class CloudMailbox:
+    """A one-slot queue between the middleware thread and the mapping thread.
+
+    The newest item wins: :meth:`put` replaces an item that was never taken and says so,
+    so a slow mapper always maps the latest cloud and drops are counted.
+    """
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
@@ -171,6 +176,7 @@ class _Mailbox:
         return dropped
 
     def take(self, timeout_s: float) -> tuple[Any, int] | None:
+        """The item, waiting up to ``timeout_s`` seconds for one (None if none came)."""
         with self._cond:
             if self._item is None:
                 self._cond.wait(timeout_s)
@@ -178,6 +184,7 @@ class _Mailbox:
         return item
 
     def wake(self) -> None:
+        """Wake a waiting :meth:`take` (it returns None when the slot is empty)."""
         with self._cond:
             self._cond.notify_all()
 
@@ -214,7 +221,7 @@ class RollingBonxaiNode:
         self._counters = NodeCounters()
         self._rate_log = RateLimitedLog(log)
         self._core_lock = threading.Lock()
-        self._mailbox = _Mailbox()
+        self._mailbox = CloudMailbox()
         self._tf_queue: deque[tuple[Any, bool]] = deque()
         self._commands: deque[str] = deque(maxlen=_COMMAND_QUEUE)
         self._mapped_since_publish: list[int] = []
@@ -265,7 +272,9 @@ class RollingBonxaiNode:
             )
 
         self._readers: list[Any] = [
-            reader(topic_name(self._params.topic_in), idl.PointCloud2, SENSOR_DATA_QOS, self._on_cloud),
+            reader(
+                topic_name(self._params.topic_in), idl.PointCloud2, SENSOR_DATA_QOS, self._on_cloud
+            ),
             reader(topic_name("/tf"), idl.TFMessage, TF_QOS, self._on_tf),
             reader(topic_name("/tf_static"), idl.TFMessage, TF_STATIC_QOS, self._on_tf_static),
             reader(

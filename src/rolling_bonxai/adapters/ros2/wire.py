@@ -56,7 +56,7 @@ def topic_name(ros_topic: str) -> str:
 
 
 def service_topics(ros_service: str) -> tuple[str, str]:
-    """DDS request and reply topics of a ROS 2 service: ``/s`` → (``rq/sRequest``, ``rr/sReply``)."""
+    """DDS request and reply topics of a ROS 2 service: ``/s`` → ``rq/sRequest``, ``rr/sReply``."""
     name = ros_service.strip("/")
     if not name:
         raise ValueError(f"ROS service name {ros_service!r} is empty")
@@ -68,7 +68,9 @@ def _typestore() -> Any:
     try:
         from rolling_bonxai.adapters.ros_interfaces import typestore
     except ImportError as err:  # rosbags missing
-        raise RosError(f"the ROS 2 type hashes need rosbags ({err}): install rolling-bonxai[ros]") from err
+        raise RosError(
+            f"the ROS 2 type hashes need rosbags ({err}): install rolling-bonxai[ros]"
+        ) from err
     return typestore()
 
 

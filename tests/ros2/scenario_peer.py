@@ -22,9 +22,17 @@ from cyclonedds.idl import IdlStruct
 
 from rolling_bonxai.adapters.ros2 import idl
 from rolling_bonxai.adapters.ros2.node import RollingBonxaiNode
-from rolling_bonxai.adapters.ros2.wire import TF_QOS, TF_STATIC_QOS, dds_qos, topic_name
+from rolling_bonxai.adapters.ros2.wire import (
+    COMMAND_QOS,
+    TF_QOS,
+    TF_STATIC_QOS,
+    dds_qos,
+    service_topics,
+    topic_name,
+)
 from rolling_bonxai.pipeline.outputs import (
     TOPIC_CHUNK_STATS,
+    TOPIC_CLEAN_MEMORY,
     TOPIC_QOS,
     TOPIC_QUICK_STATS,
     TOPIC_TRANSITION_STATE,
@@ -45,6 +53,32 @@ def _wait(condition: Callable[[], bool], timeout_s: float) -> bool:
 
 def _fields(sample: Any) -> dict[str, Any]:
     return {k: v for k, v in vars(sample).items() if k not in ("header", "sample_info")}
+
+
+def _call_clean_memory_service(side: Any) -> dict[str, Any] | None:
+    """Call ``/rolling_bonxai/clean_memory`` as a bare DDS client; the reply or None."""
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    request_topic, reply_topic = service_topics(TOPIC_CLEAN_MEMORY)
+    qos = dds_qos(COMMAND_QOS)
+    requests = DataWriter(side, Topic(side, request_topic, idl.Trigger_Request), qos=qos)
+    replies = DataReader(side, Topic(side, reply_topic, idl.Trigger_Response), qos=qos)
+    if not _wait(lambda: bool(requests.get_matched_subscriptions()), 10.0):
+        return None
+    if not _wait(lambda: bool(replies.get_matched_publications()), 10.0):
+        return None
+    requests.write(idl.Trigger_Request())
+    got: list[Any] = []
+
+    def replied() -> bool:
+        got.extend(s for s in replies.take(N=10) if isinstance(s, IdlStruct))
+        return bool(got)
+
+    if not _wait(replied, 10.0):
+        return None
+    return {"success": bool(got[0].success), "message": str(got[0].message)}
 
 
 def main() -> None:
@@ -135,6 +169,7 @@ def main() -> None:
     log.info("peer exited with %s", peer_rc)
     with node.locked():
         dirty_after_clean = len(node.core.map.dirty_chunks())
+    service_reply = _call_clean_memory_service(side)
     time.sleep(0.5)
     stats = {}
     for name, reader in stats_readers.items():
@@ -154,6 +189,7 @@ def main() -> None:
         "stats": stats,
         "dirty_before_clean": dirty_before_clean,
         "dirty_after_clean": dirty_after_clean,
+        "service_reply": service_reply,
     }
     Path(config["out"]).write_text(json.dumps(result, default=str))
 

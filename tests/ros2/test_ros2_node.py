@@ -64,9 +64,14 @@ def test_rclpy_peer_publishes_clouds_and_receives_the_map(
     quick = result["stats"]["/rolling_bonxai/quick_occupancy_stats"]
     assert quick["has_data"] is True
     assert quick["total_insertions"] == N_CLOUDS * POINTS
-    # clean memory through the topic ran once and marked no chunk dirty
-    assert result["node"]["clean_requests"] == 1
+    # clean memory through the topic ran and marked no chunk dirty
     assert result["dirty_before_clean"] == [result["dirty_after_clean"]]
+    # ... and through the std_srvs/Trigger service, called by a bare DDS client
+    reply = result["service_reply"]
+    assert reply is not None, "no reply from /rolling_bonxai/clean_memory"
+    assert reply["success"] is True
+    assert "memory cleanup completed" in reply["message"]
+    assert result["node"]["clean_requests"] == 2
 
 
 def _disk_voxels(root: Path, params: RollingParams) -> set[tuple[int, ...]]:

@@ -16,7 +16,8 @@ pytest.importorskip("cyclonedds", reason="the ros extra is not installed (rollin
 pytest.importorskip("rosbags", reason="the ros extra is not installed (rolling-bonxai[ros])")
 
 from rolling_bonxai.adapters.ros2 import convert, idl
-from rolling_bonxai.adapters.ros2.node import CloudMailbox, RateLimitedLog, domain_id_from_env
+from rolling_bonxai.adapters.ros2.live import CloudMailbox, RateLimitedLog
+from rolling_bonxai.adapters.ros2.node import domain_id_from_env
 from rolling_bonxai.adapters.ros2.wire import (
     service_topics,
     topic_name,

@@ -18,6 +18,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,22 +60,29 @@ class NetNs:
     cyclone_xml: Path
     fastdds_xml: Path
 
-    def env(self) -> dict[str, str]:
+    def env(self, *, project_site: bool = False) -> dict[str, str]:
+        """Loopback DDS configs, and the package (plus, for another venv's Python, the
+        project venv's site-packages) on ``PYTHONPATH``."""
+        path = [str(_src_dir()), str(REPO)]
+        if project_site:
+            path.append(sysconfig.get_paths()["purelib"])
         return {
             **os.environ,
             "CYCLONEDDS_URI": f"file://{self.cyclone_xml}",
             "FASTRTPS_DEFAULT_PROFILES_FILE": str(self.fastdds_xml),
-            "PYTHONPATH": os.pathsep.join([str(_src_dir()), str(REPO)]),
+            "PYTHONPATH": os.pathsep.join(path),
             "PYTHONUNBUFFERED": "1",
         }
 
-    def run(self, argv: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
+    def run(
+        self, argv: list[str], timeout_s: float, *, project_site: bool = False
+    ) -> subprocess.CompletedProcess[str]:
         """Run ``argv`` inside a new net namespace; fail the test on timeout."""
         quoted = " ".join(_quote(a) for a in argv)
         try:
             return subprocess.run(
                 ["unshare", "--net", "--", "sh", "-c", f"ip link set lo up && exec {quoted}"],
-                env=self.env(),
+                env=self.env(project_site=project_site),
                 capture_output=True,
                 text=True,
                 timeout=timeout_s,
@@ -83,11 +91,28 @@ class NetNs:
         except subprocess.TimeoutExpired as err:
             pytest.fail(f"{argv} did not finish within {timeout_s} s; stderr:\n{err.stderr!r}")
 
-    def scenario(self, script: str, config: dict[str, Any], work: Path, timeout_s: float) -> Any:
-        """Run ``tests/ros2/<script>`` with ``config`` and return its JSON result."""
+    def scenario(
+        self,
+        script: str,
+        config: dict[str, Any],
+        work: Path,
+        timeout_s: float,
+        *,
+        python: Path | None = None,
+    ) -> Any:
+        """Run ``tests/ros2/<script>`` with ``config`` and return its JSON result.
+
+        ``python``: another interpreter (the peer venv's) instead of this one; it then also
+        gets this venv's site-packages (numba, cyclonedds) after its own packages.
+        """
         config = {**config, "workdir": str(work), "out": str(work / "result.json")}
         (work / "config.json").write_text(json.dumps(config))
-        proc = self.run([sys.executable, str(HERE / script), str(work / "config.json")], timeout_s)
+        interpreter = str(python) if python is not None else sys.executable
+        proc = self.run(
+            [interpreter, str(HERE / script), str(work / "config.json")],
+            timeout_s,
+            project_site=python is not None,
+        )
         assert proc.returncode == 0, f"{script} failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
         return json.loads((work / "result.json").read_text())
 

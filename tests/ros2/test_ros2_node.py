@@ -100,3 +100,35 @@ def test_sigterm_saves_every_chunk(netns: NetNs, tmp_path: Path) -> None:
     assert final, "the node published no final snapshot"
     # every occupied voxel the node held at SIGTERM is in the chunk files, and nothing else
     assert _disk_voxels(store, scene_params(store)) == final
+
+
+def test_rclpy_backend_maps_clouds_in_frame_id_and_serves_the_trigger(
+    netns: NetNs, peer_python: Path, tmp_path: Path
+) -> None:
+    result = netns.scenario(
+        "scenario_rclpy_backend.py",
+        {"n": N_CLOUDS, "points": POINTS},
+        tmp_path,
+        timeout_s=120,
+        python=peer_python,
+    )
+    assert result["clouds_mapped"] == N_CLOUDS
+    assert result["frame"] == "map"
+    assert voxel_set(result["voxels"], RESOLUTION) == expected_in_map_frame(N_CLOUDS, POINTS)
+    # the std_srvs/Trigger service works between rclpy nodes
+    assert result["reply"] is not None
+    assert result["reply"]["success"] is True
+    assert result["clean_requests"] == 1
+
+
+def expected_in_map_frame(n: int, points: int) -> set[tuple[int, ...]]:
+    from rolling_bonxai.adapters.pointcloud2 import encode_xyz
+    from rolling_bonxai.pipeline import ServerCore
+    from tests.ros2.scene import MAP_FRAME, scene_clouds
+
+    params = scene_params()
+    with ServerCore(params) as core:
+        for pts, stamp in scene_clouds(n, points):
+            result = core.on_pointcloud2(encode_xyz(pts, frame_id=MAP_FRAME, stamp_ns=stamp))
+            assert result.status == "mapped", result.message
+        return voxel_set(core.occupied_voxels(0).points_m, params.occupancy.resolution)

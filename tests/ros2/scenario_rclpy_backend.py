@@ -26,7 +26,8 @@ from std_srvs.srv import Trigger
 
 from rolling_bonxai.adapters.pointcloud2 import decode_xyz, encode_xyz, from_ros_message
 from rolling_bonxai.adapters.ros2.convert import pointcloud2_idl
-from rolling_bonxai.adapters.ros2.rclpy_node import NODE_NAME, RclpyServer
+from rolling_bonxai.adapters.ros2.rclpy_node import NODE_NAME, RclpyServer, params_from_node
+from rolling_bonxai.config import load_params
 from tests.ros2.scene import MAP_FRAME, scene_clouds, scene_params
 
 
@@ -52,6 +53,14 @@ def main() -> None:
         or key == "stats.publish_rate"
     ]
     rclpy.init()
+    # the ament package's parameter file (the original's), read the ROS way
+    file_node = rclpy.create_node(
+        NODE_NAME,
+        cli_args=["--ros-args", "--params-file", config["params_file"]],
+        automatically_declare_parameters_from_overrides=True,
+    )
+    from_file = params_from_node(file_node)
+    file_node.destroy_node()
     server_node = rclpy.create_node(
         NODE_NAME,
         parameter_overrides=overrides,
@@ -102,6 +111,7 @@ def main() -> None:
         "reply": None if reply is None else {"success": reply.success, "message": reply.message},
         "clouds_mapped": core.counters.clouds_mapped,
         "clean_requests": server.live.counters.clean_requests,
+        "params_file_equal": from_file == load_params(config["params_file"]),
     }
     Path(config["out"]).write_text(json.dumps(result))
     executor.shutdown()

@@ -8,9 +8,11 @@ import numpy as np
 
 from rolling_bonxai.config import RollingParams
 from rolling_bonxai.grid import logodds
-from tests.ros2.conftest import HERE, NetNs
+from tests.ros2.conftest import HERE, REPO, NetNs
 from tests.ros2.scene import RESOLUTION, expected_voxels, scene_params, voxel_set
 
+AMENT = REPO / "ros2_ws" / "rolling_bonxai_ros"
+PARAMS_FILE = "rolling_bonxai_params.yaml"
 N_CLOUDS = 4
 POINTS = 3000
 
@@ -107,11 +109,13 @@ def test_rclpy_backend_maps_clouds_in_frame_id_and_serves_the_trigger(
 ) -> None:
     result = netns.scenario(
         "scenario_rclpy_backend.py",
-        {"n": N_CLOUDS, "points": POINTS},
+        {"n": N_CLOUDS, "points": POINTS, "params_file": str(AMENT / "params" / PARAMS_FILE)},
         tmp_path,
         timeout_s=120,
         python=peer_python,
     )
+    # the original's parameter file, given as --params-file, is read like load_params reads it
+    assert result["params_file_equal"] is True
     assert result["clouds_mapped"] == N_CLOUDS
     assert result["frame"] == "map"
     assert voxel_set(result["voxels"], RESOLUTION) == expected_in_map_frame(N_CLOUDS, POINTS)

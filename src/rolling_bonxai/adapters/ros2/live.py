@@ -118,6 +118,7 @@ class LiveCounters:
         published: Messages published per ROS topic.
         latencies_ns: Cloud received → first occupied-voxels publication after it was
             mapped, ns (the latest 100k).
+        map_latencies_ns: Cloud received → inserted into the map, ns (the latest 100k).
     """
 
     clouds_received: int = 0
@@ -127,6 +128,7 @@ class LiveCounters:
     clean_requests: int = 0
     published: dict[str, int] = field(default_factory=dict)
     latencies_ns: deque[int] = field(default_factory=lambda: deque(maxlen=_LATENCY_SAMPLES))
+    map_latencies_ns: deque[int] = field(default_factory=lambda: deque(maxlen=_LATENCY_SAMPLES))
 
 
 Reply = Callable[[bool, str], None]
@@ -254,6 +256,7 @@ class LiveServer:
             result = self._core.on_pointcloud2(cloud)
         if result.status == "mapped":
             self._mapped_since_publish.append(received_ns)
+            self.counters.map_latencies_ns.append(time.monotonic_ns() - received_ns)
         elif result.status == "bad_cloud":
             self.rate_log.warning("bad-cloud", f"skipped a malformed cloud: {result.message}")
         else:

@@ -2,8 +2,9 @@
 
 One DDS participant that follows the ROS 2 conventions (``rt/`` topics, ``pkg::msg::dds_::T_``
 types, type hashes in USER_DATA, ``ros_discovery_info``), so rclpy and the ``ros2`` CLI see
-it as the node ``rolling_bonxai_server_node``. Cyclone's listener thread only queues the
-samples; mapping and publishing run on the threads of :class:`~.live.LiveServer`.
+it as the node ``rolling_bonxai_server_node``. An intake thread waits on the readers (a
+wait set, so Cyclone's receive thread never runs Python) and only queues the samples;
+mapping and publishing run on the threads of :class:`~.live.LiveServer`.
 
 The clean-memory trigger is offered twice: the ``std_srvs/Trigger`` service
 ``/rolling_bonxai/clean_memory`` (bare DDS clients get the reply; an rclpy/Fast DDS client's
@@ -109,6 +110,8 @@ class RollingBonxaiNode:
             clock_ns=clock_ns,
         )
         self._closed = False
+        self._intake: threading.Thread | None = None
+        self._intake_stop = threading.Event()
         try:
             self._create_entities()
         except RollingBonxaiError:
@@ -128,7 +131,7 @@ class RollingBonxaiNode:
 
     # ------------------------------------------------------------------ DDS setup
     def _create_entities(self) -> None:
-        from cyclonedds.core import Listener
+        from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.pub import DataWriter
         from cyclonedds.sub import DataReader
@@ -137,6 +140,9 @@ class RollingBonxaiNode:
         dp = DomainParticipant(self._domain_id)
         self._participant: Any = dp
         self._topics: list[Any] = []
+        self._waitset: Any = WaitSet(dp)
+        self._handlers: list[tuple[Any, Callable[[Any], None]]] = []
+        self._conditions: list[Any] = []
 
         def topic(name: str, cls: type) -> Any:
             made = Topic(dp, name, cls)
@@ -145,12 +151,12 @@ class RollingBonxaiNode:
 
         def reader(name: str, cls: type, qos: Any, on_data: Callable[[Any], None]) -> Any:
             ros_type = idl.ros_type_name(cls)
-            return DataReader(
-                dp,
-                topic(name, cls),
-                qos=dds_qos(qos, userdata=user_data(ros_type)),
-                listener=Listener(on_data_available=on_data),
-            )
+            made = DataReader(dp, topic(name, cls), qos=dds_qos(qos, userdata=user_data(ros_type)))
+            condition = ReadCondition(made, SampleState.Any | ViewState.Any | InstanceState.Any)
+            self._waitset.attach(condition)
+            self._handlers.append((made, on_data))
+            self._conditions.append(condition)
+            return made
 
         request_topic, reply_topic = service_topics(TOPIC_CLEAN_MEMORY)
         self._readers: list[Any] = [
@@ -191,6 +197,22 @@ class RollingBonxaiNode:
         return idl.ParticipantEntitiesInfo(
             gid=idl.Gid(data=gid_bytes(self._participant.guid)), node_entities_info_seq=[node]
         )
+
+    # ----------------------------------------------------------------- intake
+    def _intake_loop(self) -> None:
+        """Take samples off the readers (this thread, never Cyclone's receive thread).
+
+        A listener would run Python on Cyclone's receive thread, which then waits for the
+        GIL while mapping runs and lets the socket buffer overflow (lost fragments, lost
+        clouds); a wait set keeps the receive path free of Python.
+        """
+        from cyclonedds.util import duration
+
+        timeout = duration(milliseconds=100)
+        while not self._intake_stop.is_set():
+            self._waitset.wait(timeout)
+            for reader, handler in self._handlers:
+                handler(reader)
 
     # ------------------------------------------------------- middleware callbacks
     def _take(self, reader: Any, kind: str) -> list[Any]:
@@ -244,8 +266,12 @@ class RollingBonxaiNode:
 
     # -------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        """Start mapping and publishing (compiles the kernels first)."""
+        """Start mapping and publishing (compiles the kernels first), then take samples."""
         self._live.start()
+        if self._intake is None:
+            self._intake = threading.Thread(target=self._intake_loop, name="rb-dds-intake")
+            self._intake.daemon = True
+            self._intake.start()
 
     @property
     def core(self) -> ServerCore:
@@ -276,9 +302,15 @@ class RollingBonxaiNode:
         if self._closed:
             return
         self._closed = True
+        self._intake_stop.set()
+        if self._intake is not None:
+            self._intake.join()
         try:
             self._live.close()
         finally:
+            self._handlers.clear()
+            self._conditions.clear()
+            self._waitset = None
             self._readers.clear()
             self._writers.clear()
             self._reply_writer = self._discovery_writer = None

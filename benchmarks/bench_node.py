@@ -242,6 +242,9 @@ def node_main(args: argparse.Namespace) -> dict[str, Any]:
     figures["publisher_cpu_s"] = children.ru_utime + children.ru_stime
     map_lat = np.asarray(node.counters.map_latencies_ns, dtype=np.float64) / 1e6
     figures["received_to_mapped_ms"] = _percentiles(map_lat)
+    third = max(map_lat.size // 3, 1)
+    figures["received_to_mapped_median_ms_first_third"] = float(np.median(map_lat[:third]))
+    figures["received_to_mapped_median_ms_last_third"] = float(np.median(map_lat[-third:]))
     figures["received_to_voxels_published_ms"] = _percentiles(node.live.latencies_ms())
     figures["voxel_publications"] = node.counters.published.get(
         "/rolling_bonxai/occupied_voxels", 0

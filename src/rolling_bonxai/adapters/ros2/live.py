@@ -99,6 +99,11 @@ class CloudMailbox:
             item, self._item = self._item, None
         return item
 
+    def empty(self) -> bool:
+        """True when no item waits in the slot."""
+        with self._cond:
+            return self._item is None
+
     def wake(self) -> None:
         """Wake a waiting :meth:`take` (it returns None when the slot is empty)."""
         with self._cond:
@@ -178,19 +183,25 @@ class LiveServer:
         """The lock the mapping and output threads hold while they use the core."""
         return self._lock
 
+    @property
+    def cloud_waiting(self) -> bool:
+        """True while a received cloud waits for the mapping thread."""
+        return not self._mailbox.empty()
+
     # ------------------------------------------------------- transport callbacks
     def offer_cloud(self, message: Any, received_ns: int | None = None) -> None:
         """Queue a PointCloud2-shaped message (any binding); the newest one wins."""
         received = time.monotonic_ns() if received_ns is None else received_ns
         self.counters.clouds_received += 1
         if self._mailbox.put((message, received)):
-            with self._lock:
-                self._core.counters.clouds_dropped_queue += 1
-                dropped = self._core.counters.clouds_dropped_queue
+            # only this (transport) thread writes the drop count: no lock, so a transport
+            # callback never waits for a mapping insert
+            counters = self._core.counters
+            counters.clouds_dropped_queue += 1
             self.rate_log.warning(
                 "queue",
-                f"mapping is slower than {self._topic_in}: dropped a cloud ({dropped} so "
-                "far); the newest cloud is mapped",
+                f"mapping is slower than {self._topic_in}: dropped a cloud "
+                f"({counters.clouds_dropped_queue} so far); the newest cloud is mapped",
             )
 
     def offer_tf(self, message: Any, *, static: bool) -> None:

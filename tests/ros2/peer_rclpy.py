@@ -32,6 +32,7 @@ from rclpy.qos import (
 )
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Empty
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 
@@ -117,6 +118,19 @@ def main() -> None:
             spin_for(0.05)
             if _wait_line("clean") == "next":
                 break
+    service_reply = None
+    if config.get("service"):
+        # rclpy (Fast DDS) client -> our plain-DDS service: the request is served, the reply
+        # is expected to be dropped by Fast DDS (no related_sample_identity); recorded as is
+        client = node.create_client(Trigger, "/rolling_bonxai/clean_memory")
+        if client.wait_for_service(timeout_sec=10.0):
+            future = client.call_async(Trigger.Request())
+            end = time.monotonic() + 3.0
+            while not future.done() and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            if future.done():
+                service_reply = bool(future.result().success)
+        _wait_line("service")
     voxels.clear()
     markers.clear()
     deadline = time.monotonic() + 15.0
@@ -133,6 +147,7 @@ def main() -> None:
         ],
         "nodes": [[name, ns] for name, ns in names],
         "topics": {name: list(types) for name, types in topics},
+        "service_reply": service_reply,
     }
     Path(config["out"]).write_text(json.dumps(result))
     print("done", flush=True)

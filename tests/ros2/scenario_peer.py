@@ -132,6 +132,7 @@ def main() -> None:
         "clouds": str(work / "clouds.npz"),
         "bad": bool(config.get("bad")),
         "clean": bool(config.get("clean")),
+        "service": bool(config.get("service")),
         "out": str(work / "peer.json"),
     }
     (work / "peer_config.json").write_text(json.dumps(peer_config))
@@ -155,6 +156,8 @@ def main() -> None:
         log.info("peer sent %s", label)
         if label == "bad":
             ok = _wait(lambda: core_counters.bad_clouds >= 1, 3.0)
+        elif label == "service":
+            ok = _wait(lambda: counters.clean_requests >= 2, 3.0)
         elif label == "clean":
             with node.locked():
                 dirty_before_clean.append(len(node.core.map.dirty_chunks()))

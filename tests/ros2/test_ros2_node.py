@@ -30,6 +30,7 @@ def test_rclpy_peer_publishes_clouds_and_receives_the_map(
             "peer_script": str(HERE / "peer_rclpy.py"),
             "bad": True,
             "clean": True,
+            "service": True,
         },
         tmp_path,
         timeout_s=120,
@@ -68,12 +69,15 @@ def test_rclpy_peer_publishes_clouds_and_receives_the_map(
     assert quick["total_insertions"] == N_CLOUDS * POINTS
     # clean memory through the topic ran and marked no chunk dirty
     assert result["dirty_before_clean"] == [result["dirty_after_clean"]]
-    # ... and through the std_srvs/Trigger service, called by a bare DDS client
+    # ... through the std_srvs/Trigger service called by the rclpy (Fast DDS) client: the
+    # request is served (whether Fast DDS delivers the reply is recorded, not required) ...
+    assert "service_reply" in peer
+    # ... and called by a bare DDS client, which gets the reply
     reply = result["service_reply"]
     assert reply is not None, "no reply from /rolling_bonxai/clean_memory"
     assert reply["success"] is True
     assert "memory cleanup completed" in reply["message"]
-    assert result["node"]["clean_requests"] == 2
+    assert result["node"]["clean_requests"] == 3
 
 
 def _disk_voxels(root: Path, params: RollingParams) -> set[tuple[int, ...]]:

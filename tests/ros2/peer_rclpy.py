@@ -137,6 +137,14 @@ def main() -> None:
     while (not voxels or not markers) and time.monotonic() < deadline:
         spin_for(0.1)
     names = node.get_node_names_and_namespaces()
+    endpoints = [
+        {
+            "node": info.node_name,
+            "version": info.topic_type_hash.version,
+            "hash": bytes(info.topic_type_hash.value).hex(),
+        }
+        for info in node.get_publishers_info_by_topic("/rolling_bonxai/occupied_voxels")
+    ]
     topics = node.get_topic_names_and_types()
     result = {
         "voxels": _decode_xyz(voxels[-1]) if voxels else None,
@@ -148,6 +156,7 @@ def main() -> None:
         "nodes": [[name, ns] for name, ns in names],
         "topics": {name: list(types) for name, types in topics},
         "service_reply": service_reply,
+        "voxel_publishers": endpoints,
     }
     Path(config["out"]).write_text(json.dumps(result))
     print("done", flush=True)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rolling_bonxai.adapters.ros2.wire import type_hash
 from rolling_bonxai.config import RollingParams
 from rolling_bonxai.grid import logodds
 from tests.ros2.conftest import HERE, REPO, NetNs
@@ -48,6 +49,12 @@ def test_rclpy_peer_publishes_clouds_and_receives_the_map(
     assert received == expected_voxels(scene_params(), N_CLOUDS, POINTS)
     # the peer sees the node by name, and every output topic with its ROS type
     assert ["rolling_bonxai_server_node", "/"] in peer["nodes"]
+    # ... as the owner of its endpoints (ros_discovery_info GIDs), with the right type hash
+    digest = type_hash("sensor_msgs/msg/PointCloud2")
+    assert digest is not None
+    assert peer["voxel_publishers"] == [
+        {"node": "rolling_bonxai_server_node", "version": 1, "hash": digest.removeprefix("RIHS01_")}
+    ]
     topics = peer["topics"]
     assert topics["/rolling_bonxai/occupied_voxels"] == ["sensor_msgs/msg/PointCloud2"]
     assert topics["/rolling_bonxai/chunk_stats"] == ["rolling_bonxai_msgs/msg/ChunkStats"]

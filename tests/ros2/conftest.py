@@ -160,6 +160,14 @@ def _base_python() -> str:
     return str(base if base.exists() else sys.executable)
 
 
+def _progress(message: str) -> None:
+    """Progress of the one-time venv build, shown even while pytest captures output."""
+    stream = sys.__stderr__
+    if stream is not None:
+        stream.write(f"[ros2 tests] {message}\n")
+        stream.flush()
+
+
 @pytest.fixture(scope="session")
 def peer_python() -> Path:
     """The peer venv's Python, creating the venv (minutes, once) when missing."""
@@ -168,7 +176,7 @@ def peer_python() -> Path:
     if (venv / _READY).is_file() and python.exists():
         return python
     started = time.monotonic()
-    print(f"\n[ros2 tests] creating the rclpy peer venv in {venv} (one time, a few minutes)")
+    _progress(f"creating the rclpy peer venv in {venv} (one time, about 30 s to minutes)")
     if venv.exists():
         shutil.rmtree(venv)
     steps = [
@@ -176,7 +184,7 @@ def peer_python() -> Path:
         [str(venv / "bin" / "pip"), "install", "--progress-bar", "off", *PEER_PACKAGES],
     ]
     for step in steps:
-        print(f"[ros2 tests] $ {' '.join(step)}", flush=True)
+        _progress(f"$ {' '.join(step)}")
         proc = subprocess.run(step, capture_output=True, text=True, timeout=1800, check=False)
         if proc.returncode != 0:
             pytest.skip(f"cannot build the rclpy peer venv: {proc.stderr.strip()[-800:]}")
@@ -190,5 +198,5 @@ def peer_python() -> Path:
     if check.returncode != 0:
         pytest.skip(f"the rclpy peer venv does not import rclpy: {check.stderr.strip()[-800:]}")
     (venv / _READY).write_text("ok\n")
-    print(f"[ros2 tests] peer venv ready in {time.monotonic() - started:.0f} s", flush=True)
+    _progress(f"peer venv ready in {time.monotonic() - started:.0f} s")
     return python

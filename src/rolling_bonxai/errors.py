@@ -14,6 +14,7 @@ __all__ = [
     "ConfigError",
     "MissingExtraError",
     "RollingBonxaiError",
+    "RosError",
     "StorageError",
     "StoreLockedError",
     "StoreMismatchError",
@@ -88,3 +89,7 @@ class StoreMismatchError(StorageError):
 
 class ViewerError(RollingBonxaiError):
     """The live viewer could not start (port taken, bad address) or record (MCAP file)."""
+
+
+class RosError(RollingBonxaiError):
+    """A ROS 2 front end cannot run (missing ``ros`` extra, DDS failure)."""

@@ -599,6 +599,117 @@ def test_close_timeout_reports_saves_still_running(make_io: Callable[..., ChunkI
         with pytest.raises(UnsavedChunksError, match="still being written") as info:
             io.close(timeout_s=0.0)
         assert info.value.keys == {key}
-    io._save_pool.shutdown(wait=True)  # the save goes on in the background and lands
+    for pool in io._save_pools:  # the save goes on in the background and lands
+        pool.shutdown(wait=True)
     assert_same(file_cells(store, key), cells)
     assert io_threads() == []
+
+
+# ---------------------------------------------------------------- several save threads, one key
+
+
+class _RecordingStore(FileChunkStore):
+    """A real file store that records, per key, which thread wrote which snapshot and when
+    two threads were inside ``write`` for one key at once (which must never happen)."""
+
+    def __init__(self, root: Path) -> None:
+        super().__init__(root)
+        self.guard = threading.Lock()
+        self.inside: dict[Key, int] = {}
+        self.overlaps = 0
+        self.written: dict[Key, list[int]] = {}
+        self.threads: dict[Key, set[str]] = {}
+
+    def write(self, key: Key, data: bytes, now_ns: int) -> object:  # type: ignore[override]
+        stamp = int(decode_cells(data).logodds[0])  # the snapshot's number (see below)
+        with self.guard:
+            self.inside[key] = self.inside.get(key, 0) + 1
+            self.overlaps += self.inside[key] > 1
+            self.written.setdefault(key, []).append(stamp)
+            self.threads.setdefault(key, set()).add(threading.current_thread().name)
+        try:
+            return super().write(key, data, now_ns)
+        finally:
+            with self.guard:
+                self.inside[key] -= 1
+
+
+def _numbered(key: Key, number: int) -> ChunkCells:
+    """A one-cell snapshot of ``key`` whose log-odds is ``number``."""
+    lo, _ = CS.chunk_voxel_bounds(key)
+    return ChunkCells(np.asarray(lo, np.int32).reshape(1, 3), np.array([number], np.int32))
+
+
+def test_many_save_threads_one_key_newest_wins_in_order(tmp_path: Path) -> None:
+    """Item 4: thousands of saves on one hot key and a few others, four save threads.
+
+    Each key's writes run on one thread, in submission order (the written snapshot numbers
+    only grow), never two at once, no worker job crashes, and every file ends as its newest
+    snapshot. The first phase gates the hot key's first write on the store's key lock, so
+    the queue behind it is long when it resumes (the case the old ownership flags broke).
+    """
+    store = _RecordingStore(tmp_path / "map")
+    io = ChunkIO(store, CS, num_load_threads=1, num_save_threads=4)
+    hot: Key = (0, 0, 0)
+    others: list[Key] = [(1, 0, 0), (0, -1, 0), (-3, 2, 1), (5, 5, -5), (2, 2, 2)]
+    newest: dict[Key, int] = {}
+    number = 0
+
+    def save(key: Key) -> None:
+        nonlocal number
+        number += 1
+        newest[key] = number
+        io.submit_save(key, _numbered(key, number))
+
+    with store._locked(hot):  # the hot key's first write waits inside the store
+        save(hot)
+        for _ in range(1500):
+            save(hot)
+            save(others[number % len(others)])
+    for round_ in range(3000):
+        save(hot)
+        if round_ % 3 == 0:
+            save(others[round_ % len(others)])
+        if round_ % 500 == 499:
+            assert io.flush(timeout_s=WAIT_S)
+            assert io.poll() == ([], [])  # raises if a worker job crashed
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.poll() == ([], [])
+    io.close()
+    assert store.overlaps == 0
+    for key, numbers in store.written.items():
+        assert numbers == sorted(numbers), f"an older snapshot of {key} was written later"
+        assert numbers[-1] == newest[key]
+        assert len(store.threads[key]) == 1, f"{key} was written by {store.threads[key]}"
+    fresh = FileChunkStore(tmp_path / "map")
+    assert fresh.keys() == set(newest)
+    for key, last in newest.items():
+        assert_same(file_cells(fresh, key), _numbered(key, last))
+    s = io.stats()
+    assert s.saves_requested == s.saves_completed == number
+    assert s.pending_saves == 0
+
+
+def test_close_gives_up_on_a_hung_write_and_names_the_key(tmp_path: Path) -> None:
+    """close() always ends: a write that never returns is reported, the rest is saved."""
+    store = FileChunkStore(tmp_path / "map")
+    io = ChunkIO(store, CS, num_save_threads=2)
+    hung: Key = (0, 0, 0)
+    fine = [
+        k
+        for k in ((1, 0, 0), (2, 0, 0), (3, 0, 0), (4, 0, 0))
+        if io._shard(k) is not io._shard(hung)
+    ]
+    assert fine
+    with store._locked(hung):
+        io.submit_save(hung, _numbered(hung, 1))
+        for i, key in enumerate(fine):
+            io.submit_save(key, _numbered(key, i + 2))
+        with pytest.raises(UnsavedChunksError, match=r"\(0, 0, 0\): still being written") as info:
+            io.close(stall_timeout_s=0.5)
+        assert info.value.keys == {hung}
+        for i, key in enumerate(fine):  # the other shard's saves landed
+            assert_same(file_cells(store, key), _numbered(key, i + 2))
+    for pool in io._save_pools:  # released: the hung write lands in the background
+        pool.shutdown(wait=True)
+    assert_same(file_cells(store, hung), _numbered(hung, 1))

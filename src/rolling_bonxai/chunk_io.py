@@ -8,13 +8,13 @@ Loads run on ``num_load_threads`` workers, highest priority first (equal priorit
 request order). The executor is FIFO, so every request submits one generic job that pops
 the best entry of our own heap when it runs; cancelled or re-prioritised entries are skipped.
 
-Saves run on ``num_save_threads`` workers in FIFO order. Each key has an ordered list of
-operations (saves and set-asides). One worker at a time owns a key (a per-key lock that
-never blocks a worker: a job finding its key owned leaves the work to the owner) and runs
-that key's operations in submission order; consecutive saves of one key collapse into one
-write of the newest snapshot, so an older snapshot can never overwrite a newer one. A
-snapshot stays in memory until it is on disk, which gives the two properties the original
-lacked (SPEC D1, D2):
+Saves run on ``num_save_threads`` single-thread executors ("shards"); a key always goes to
+the same shard (a stable hash of the key), so all disk operations of one key (saves and
+set-asides) run on one thread in submission order and no two threads ever write one key.
+Each key has an ordered list of operations; a job runs the list from its head, and
+consecutive saves of one key collapse into one write of the newest snapshot, so an older
+snapshot can never overwrite a newer one. A snapshot stays in memory until it is on disk,
+which gives the two properties the original lacked (SPEC D1, D2):
 
 * a load of a key with a save queued, running or failed is served from that snapshot at
   once (never from a half-written or stale file);
@@ -59,6 +59,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rolling_bonxai._interrupts import deferred_sigint
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_key
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import _kernels
@@ -81,6 +82,8 @@ _RESOLUTION_TOLERANCE = 5e-7 * (1.0 + 1e-9)  # six decimals in the header (%lf),
 _INT32_MIN = -(2**31)
 _INT32_MAX = 2**31 - 1
 _MAX_LISTED_KEYS = 20
+CLOSE_STALL_TIMEOUT_S = 30.0
+""":meth:`ChunkIO.close` gives up when no I/O job finished for this long (a hung disk)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -262,7 +265,6 @@ class _KeyOps:
     """Outstanding disk operations of one key, in submission order."""
 
     ops: deque[_SaveOp | _AsideOp] = field(default_factory=deque)
-    owned: bool = False  # a worker is running this key's operations
     jobs: int = 0  # submitted jobs for this key not yet finished
     failed_seq: int = -1  # jobs submitted at or before this sequence number skip
     error: Exception | None = None  # why the last attempt failed; None if it did not
@@ -314,7 +316,8 @@ class ChunkIO:
         self._finished_keys: set[ChunkKey] = set()
         # saves
         self._keys: dict[ChunkKey, _KeyOps] = {}
-        self._save_jobs = 0
+        self._save_jobs = 0  # queued or running save jobs (see _submit_save_job_locked)
+        self._progress = 0  # jobs finished so far: close() waits while it grows
         self._failures: list[SaveFailure] = []
         self._internal_errors: list[BaseException] = []
         # counters
@@ -331,8 +334,10 @@ class ChunkIO:
         self._load_pool = ThreadPoolExecutor(
             num_load_threads, "rolling-bonxai-load", initializer=_yield_to_mapping_thread
         )
-        self._save_pool = ThreadPoolExecutor(
-            num_save_threads, "rolling-bonxai-save", initializer=_yield_to_mapping_thread
+        # One thread per shard: a key's operations are FIFO on one thread (see the docstring).
+        self._save_pools = tuple(
+            ThreadPoolExecutor(1, f"rolling-bonxai-save-{i}", initializer=_yield_to_mapping_thread)
+            for i in range(num_save_threads)
         )
 
     def __enter__(self) -> ChunkIO:
@@ -542,6 +547,7 @@ class ChunkIO:
             with self._changed:
                 self._load_seconds += time.perf_counter() - start
                 self._running.discard(key)
+                self._progress += 1
                 if result is not None:
                     self._finish_load_locked(result)
                 self._changed.notify_all()
@@ -628,8 +634,7 @@ class ChunkIO:
         with self._lock:
             self._check_open()
             self._saves_requested += 1
-            future = self._queue_op_locked(key, _SaveOp(cells))
-        future.add_done_callback(self._job_done)
+            self._queue_op_locked(key, _SaveOp(cells))
 
     def set_aside(self, key: ChunkKey, reason: str) -> None:
         """Queue moving the key's files into the quarantine, ordered with its saves.
@@ -644,66 +649,75 @@ class ChunkIO:
         key = as_chunk_key(key)
         with self._lock:
             self._check_open()
-            future = self._queue_op_locked(key, _AsideOp(str(reason)))
-        future.add_done_callback(self._job_done)
+            self._queue_op_locked(key, _AsideOp(str(reason)))
 
     def retry_failed_saves(self) -> int:
         """Re-queue every key whose last write failed; returns how many were re-queued."""
         with self._lock:
             failed = [k for k, s in self._keys.items() if s.ops and s.error is not None]
-            futures = [self._submit_save_job_locked(key) for key in failed]
-        for future in futures:
-            future.add_done_callback(self._job_done)
+            for key in failed:
+                self._submit_save_job_locked(key)
         if failed:
             log.info("retrying %d failed chunk saves", len(failed))
         return len(failed)
 
-    def _queue_op_locked(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> Future[None]:
+    def _queue_op_locked(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
         state = self._keys.get(key)
         if state is None:
             state = self._keys[key] = _KeyOps()
         state.ops.append(op)
-        return self._submit_save_job_locked(key)
+        self._submit_save_job_locked(key)
 
-    def _submit_save_job_locked(self, key: ChunkKey) -> Future[None]:
-        # The caller adds the done-callback after releasing the lock (it may run at once).
+    def _shard(self, key: ChunkKey) -> ThreadPoolExecutor:
+        """The one save thread of ``key`` (a stable hash: the same key, the same thread)."""
+        cx, cy, cz = key
+        mixed = (cx * 73_856_093) ^ (cy * 19_349_663) ^ (cz * 83_492_791)
+        return self._save_pools[mixed % len(self._save_pools)]
+
+    def _submit_save_job_locked(self, key: ChunkKey) -> None:
+        """Submit one job for ``key`` to its shard; the counters change only once it is queued.
+
+        The job decrements them in its ``finally`` under the same lock, so they cannot leak.
+        """
         self._seq += 1
         state = self._keys[key]
+        self._shard(key).submit(self._save_job, key, state, self._seq)
         state.jobs += 1
         self._save_jobs += 1
-        return self._save_pool.submit(self._save_job, key, self._seq)
 
-    def _save_job(self, key: ChunkKey, seq: int) -> None:
-        """Run the key's queued operations in order, unless another worker owns the key.
+    def _save_job(self, key: ChunkKey, state: _KeyOps, seq: int) -> None:
+        """Run the key's queued operations in order (only this key's shard thread runs them).
 
         Jobs submitted before the key's last failure skip: their operations were part of
         the failed attempt and wait for :meth:`retry_failed_saves` or a newer save.
         """
-        with self._lock:
-            state = self._keys[key]
-            run = not state.owned and seq > state.failed_seq
-            if run:
-                state.owned = True
-                state.error = None
         try:
+            with self._lock:
+                run = seq > state.failed_seq
+                if run:
+                    state.error = None
             if run:
                 self._run_key_ops(key, state)
+        except BaseException as err:  # a bug: poll() raises it
+            log.error("ChunkIO save job of chunk %s failed: %r", key, err)
+            with self._lock:
+                self._internal_errors.append(err)
+            if not isinstance(err, Exception):
+                raise
         finally:
             with self._changed:
-                if run and state.owned:  # only if _run_key_ops itself crashed
-                    state.owned = False
                 state.jobs -= 1
                 self._save_jobs -= 1
-                if not state.ops and state.jobs == 0 and self._keys.get(key) is state:
+                self._progress += 1
+                if not state.ops and state.jobs <= 0 and self._keys.get(key) is state:
                     del self._keys[key]
                 self._changed.notify_all()
 
     def _run_key_ops(self, key: ChunkKey, state: _KeyOps) -> None:
-        """Perform ``state.ops`` from the head until empty or a failure (key is owned)."""
+        """Perform ``state.ops`` from the head until empty or a failure."""
         while True:
             with self._lock:
                 if not state.ops:
-                    state.owned = False  # in the same critical section as the check
                     return
                 head = state.ops[0]
                 count = 1
@@ -730,7 +744,6 @@ class ChunkIO:
                     continue
                 state.error = error
                 state.failed_seq = self._seq
-                state.owned = False
                 self._failures.append(SaveFailure(key, error))
                 self._saves_failed += 1
             log.warning("saving chunk %s failed (kept in memory): %s", key, error)
@@ -784,26 +797,32 @@ class ChunkIO:
             True if nothing is left unsaved (no failed key) and the wait did not time out.
         """
         with self._changed:
-            done = self._changed.wait_for(lambda: self._save_jobs == 0, timeout_s)
+            done = self._changed.wait_for(lambda: self._save_jobs <= 0, timeout_s)
             return done and not any(s.ops for s in self._keys.values())
 
-    def close(self, timeout_s: float | None = None) -> None:
+    def close(
+        self, timeout_s: float | None = None, stall_timeout_s: float = CLOSE_STALL_TIMEOUT_S
+    ) -> None:
         """Cancel queued loads, finish running ones, write every pending save, stop threads.
 
-        Failed saves get one more attempt. Idempotent. With a timeout, saves still running
-        when it expires go on in the background (their threads are not killed) and are
-        reported as unsaved.
+        Always ends: it waits while the workers make progress, and gives up when
+        ``timeout_s`` (total, None = no total limit) expires or no job finished for
+        ``stall_timeout_s`` seconds (a hung disk). Every key with queued work gets a job
+        (failed saves get one more attempt). Idempotent. Saves still running when it gives
+        up go on in the background (threads cannot be killed) and are reported as unsaved.
+        A KeyboardInterrupt on the main thread is held back until the end (see
+        :func:`rolling_bonxai._interrupts.deferred_sigint`).
 
         Raises:
             UnsavedChunksError: (a ``StorageError``) after everything else was done, if some
                 snapshots are not on disk; it names the keys and reasons, and the data stays
                 available through :meth:`snapshot`.
         """
+        with deferred_sigint():
+            self._close(timeout_s, stall_timeout_s)
+
+    def _close(self, timeout_s: float | None, stall_timeout_s: float) -> None:
         deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
-
-        def remaining() -> float | None:
-            return None if deadline is None else max(0.0, deadline - time.monotonic())
-
         with self._lock:
             if self._closing:
                 return
@@ -812,11 +831,14 @@ class ChunkIO:
             self._queued.clear()
             self._heap.clear()
             self._loads_cancelled += cancelled
-        self.retry_failed_saves()
-        with self._changed:
-            saves_done = self._changed.wait_for(lambda: self._save_jobs == 0, remaining())
-            loads_done = self._changed.wait_for(lambda: not self._running, remaining())
-        self._save_pool.shutdown(wait=saves_done)
+            for key in [k for k, s in self._keys.items() if s.ops]:
+                self._submit_save_job_locked(key)
+        saves_done = self._wait_with_progress(
+            lambda: self._save_jobs <= 0, deadline, stall_timeout_s
+        )
+        loads_done = self._wait_with_progress(lambda: not self._running, deadline, stall_timeout_s)
+        for pool in self._save_pools:
+            pool.shutdown(wait=saves_done)
         self._load_pool.shutdown(wait=loads_done)
         with self._lock:
             self._closed = True
@@ -829,13 +851,39 @@ class ChunkIO:
             cancelled,
         )
         if unsaved:
-            raise self._unsaved_error(unsaved)
+            why = "still being written when close() gave up" + (
+                "" if saves_done else f" (no progress for {stall_timeout_s:g} s, or timeout)"
+            )
+            raise self._unsaved_error(unsaved, why)
 
-    def _unsaved_error(self, unsaved: dict[ChunkKey, _KeyOps]) -> UnsavedChunksError:
+    def _wait_with_progress(
+        self, done: Callable[[], bool], deadline: float | None, stall_timeout_s: float
+    ) -> bool:
+        """Wait until ``done()``; False once ``deadline`` passed or no job finished for a while."""
+        with self._changed:
+            while not done():
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    return False
+                wait_s = (
+                    stall_timeout_s if deadline is None else min(stall_timeout_s, deadline - now)
+                )
+                seen = self._progress
+                self._changed.wait(max(0.0, wait_s))  # every finished job notifies
+                if self._progress == seen and not done():
+                    if deadline is None or time.monotonic() < deadline:
+                        log.error(
+                            "chunk I/O: no job finished for %.1f s; giving up waiting",
+                            stall_timeout_s,
+                        )
+                    return False
+            return True
+
+    def _unsaved_error(self, unsaved: dict[ChunkKey, _KeyOps], why: str) -> UnsavedChunksError:
         parts = []
         for key in sorted(unsaved)[:_MAX_LISTED_KEYS]:
             err = unsaved[key].error
-            parts.append(f"{key}: {err}" if err is not None else f"{key}: still being written")
+            parts.append(f"{key}: {err}" if err is not None else f"{key}: {why}")
         more = len(unsaved) - _MAX_LISTED_KEYS
         if more > 0:
             parts.append(f"... and {more} more")

@@ -9,12 +9,15 @@ The kernels are in ``_kernels.py``; this class owns the arrays, grows them and c
 arguments once.
 
 Growth allocates with ``np.zeros`` and copies only the used rows, so the spare capacity of
-large arrays stays as untouched zero pages (not resident) until blocks are created.
+large arrays stays as untouched zero pages (not resident) until blocks are created. It builds
+every new array first and swaps them in with one attribute assignment of a
+``_GridArrays`` tuple, so an exception (a ``KeyboardInterrupt``, ``MemoryError``) at any
+point of a growth leaves either the old arrays or the new ones, never a mix of sizes.
 """
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,43 +35,53 @@ _GROWTH = 4  # spare capacity stays untouched zero pages, so a large factor is c
 _Scalar = TypeVar("_Scalar", bound=np.generic)
 
 
+class _GridArrays(NamedTuple):
+    """Every per-block array and the hash table; replaced as a whole, never field by field.
+
+    All per-block arrays have the same first dimension (the block capacity); the table maps
+    block coordinates to rows ``0 .. block_count-1``.
+    """
+
+    table: NDArray[np.int32]
+    block_coords: NDArray[np.int32]
+    logodds: NDArray[np.int32]
+    mask: NDArray[np.uint64]
+    touched: NDArray[np.uint64]
+    touched_scan: NDArray[np.int64]
+    endpoint_mask: NDArray[np.uint64]
+    scan_blocks: NDArray[np.int32]
+    shadow: NDArray[np.uint64]
+    shadow_scan: NDArray[np.int64]
+    shadow_blocks: NDArray[np.int32]
+
+    @property
+    def capacity(self) -> int:
+        return int(self.block_coords.shape[0])
+
+
 class VoxelGrid:
     """Sparse grid of int32 log-odds cells keyed by int32 voxel index."""
 
-    __slots__ = (
-        "_block_coords",
-        "_endpoint_mask",
-        "_logodds",
-        "_mask",
-        "_meta",
-        "_scan_blocks",
-        "_shadow",
-        "_shadow_blocks",
-        "_shadow_scan",
-        "_table",
-        "_take_values",
-        "_take_voxels",
-        "_touched",
-        "_touched_scan",
-    )
+    __slots__ = ("_arrays", "_meta", "_take")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS) -> None:
         capacity = max(8, int(initial_blocks))
-        self._block_coords = np.zeros((capacity, 3), dtype=np.int32)
-        self._logodds = np.zeros((capacity, k.LEAF_CELLS), dtype=np.int32)
-        self._mask = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
-        self._touched = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
-        self._touched_scan = np.zeros(capacity, dtype=np.int64)
-        self._endpoint_mask = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
-        self._scan_blocks = np.zeros(capacity, dtype=np.int32)
-        self._shadow = np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64)
-        self._shadow_scan = np.zeros(capacity, dtype=np.int64)
-        self._shadow_blocks = np.zeros(capacity, dtype=np.int32)
-        self._table = np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32)
+        self._arrays = _GridArrays(
+            table=np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32),
+            block_coords=np.zeros((capacity, 3), dtype=np.int32),
+            logodds=np.zeros((capacity, k.LEAF_CELLS), dtype=np.int32),
+            mask=np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64),
+            touched=np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64),
+            touched_scan=np.zeros(capacity, dtype=np.int64),
+            endpoint_mask=np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64),
+            scan_blocks=np.zeros(capacity, dtype=np.int32),
+            shadow=np.zeros((capacity, k.MASK_WORDS), dtype=np.uint64),
+            shadow_scan=np.zeros(capacity, dtype=np.int64),
+            shadow_blocks=np.zeros(capacity, dtype=np.int32),
+        )
         self._meta = np.zeros(2, dtype=np.int64)
-        # Reused output buffers of ``take_box`` (grown on demand, results are copied out).
-        self._take_voxels = np.zeros((0, 3), dtype=np.int32)
-        self._take_values = np.zeros(0, dtype=np.int32)
+        # Reused output buffers of ``take_box`` removals (grown on demand, results copied out).
+        self._take = _take_buffers(0)
 
     # ----------------------------------------------------------------- size and memory
     @property
@@ -89,25 +102,12 @@ class VoxelGrid:
     @property
     def memory_usage_bytes(self) -> int:
         """Bytes used by allocated blocks plus the hash table."""
-        return self.block_count * BLOCK_BYTES + int(self._table.nbytes)
+        return self.block_count * BLOCK_BYTES + int(self._arrays.table.nbytes)
 
     @property
     def reserved_bytes(self) -> int:
         """Bytes of all arrays including spare capacity (mostly untouched zero pages)."""
-        arrays = (
-            self._block_coords,
-            self._logodds,
-            self._mask,
-            self._touched,
-            self._touched_scan,
-            self._endpoint_mask,
-            self._scan_blocks,
-            self._shadow,
-            self._shadow_scan,
-            self._shadow_blocks,
-            self._table,
-        )
-        return sum(int(a.nbytes) for a in arrays)
+        return sum(int(a.nbytes) for a in self._arrays)
 
     @property
     def kernel_arrays(
@@ -122,60 +122,54 @@ class VoxelGrid:
         NDArray[np.int64],
     ]:
         """(table, block_coords, logodds, mask, touched, touched_scan, meta) for the kernels."""
-        return (
-            self._table,
-            self._block_coords,
-            self._logodds,
-            self._mask,
-            self._touched,
-            self._touched_scan,
-            self._meta,
-        )
+        a = self._arrays
+        return (a.table, a.block_coords, a.logodds, a.mask, a.touched, a.touched_scan, self._meta)
 
     @property
     def scan_scratch(self) -> tuple[NDArray[np.uint64], NDArray[np.int32]]:
         """(endpoint_mask, scan_blocks) scratch arrays of ``insert_scan``."""
-        return self._endpoint_mask, self._scan_blocks
+        a = self._arrays
+        return a.endpoint_mask, a.scan_blocks
 
     @property
     def shadow_arrays(self) -> tuple[NDArray[np.uint64], NDArray[np.int64], NDArray[np.int32]]:
         """(shadow, shadow_scan, shadow_blocks): the second ray-marking thread's scratch."""
-        return self._shadow, self._shadow_scan, self._shadow_blocks
+        a = self._arrays
+        return a.shadow, a.shadow_scan, a.shadow_blocks
 
     @property
     def apply_arrays(
         self,
     ) -> tuple[NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint64], NDArray[np.int32]]:
         """(touched, endpoint_mask, mask, logodds) for ``apply_ray_misses``."""
-        return self._touched, self._endpoint_mask, self._mask, self._logodds
+        a = self._arrays
+        return a.touched, a.endpoint_mask, a.mask, a.logodds
 
     def add_cells(self, count: int) -> None:
         """Account for ``count`` cells a kernel created outside ``meta``."""
         self._meta[k.META_CELLS] += count
 
     def grow(self, extra_blocks: int) -> None:
-        """Make room for at least ``extra_blocks`` more blocks (amortised geometric growth)."""
-        needed = self.block_count + int(extra_blocks)
-        capacity = self._block_coords.shape[0]
-        if needed > capacity:
-            new_capacity = max(needed, capacity * _GROWTH)
-            used = self.block_count
-            self._block_coords = _regrow(self._block_coords, new_capacity, used)
-            self._logodds = _regrow(self._logodds, new_capacity, used)
-            self._mask = _regrow(self._mask, new_capacity, used)
-            self._touched = _regrow(self._touched, new_capacity, used)
-            self._touched_scan = _regrow(self._touched_scan, new_capacity, used)
-            self._endpoint_mask = _regrow(self._endpoint_mask, new_capacity, used)
-            self._scan_blocks = _regrow(self._scan_blocks, new_capacity, used)
-            self._shadow = _regrow(self._shadow, new_capacity, used)
-            self._shadow_scan = _regrow(self._shadow_scan, new_capacity, used)
-            self._shadow_blocks = _regrow(self._shadow_blocks, new_capacity, used)
+        """Make room for at least ``extra_blocks`` more blocks (amortised geometric growth).
+
+        All-or-nothing: the new arrays are built aside and swapped in with one assignment.
+        """
+        old = self._arrays
+        used = self.block_count
+        needed = used + int(extra_blocks)
+        grown = old
+        if needed > old.capacity:
+            capacity = max(needed, old.capacity * _GROWTH)
+            grown = _GridArrays(old.table, *(_regrow(a, capacity, used) for a in old[1:]))
         table_size = _table_size_for(needed)
-        if table_size > self._table.shape[0]:
-            self._table = np.full(
-                (max(table_size, 2 * self._table.shape[0]), 4), k.EMPTY_SLOT, dtype=np.int32
+        if table_size > old.table.shape[0]:
+            table = np.full(
+                (max(table_size, 2 * old.table.shape[0]), 4), k.EMPTY_SLOT, dtype=np.int32
             )
-            k.rebuild_table(self._table, self._block_coords, self.block_count)
+            k.rebuild_table(table, grown.block_coords, used)
+            grown = grown._replace(table=table)
+        if grown is not old:
+            self._arrays = grown  # the one commit point
 
     # ---------------------------------------------------------------------- reading
     def lookup(self, voxels: NDArray[np.int32]) -> tuple[NDArray[np.int32], NDArray[np.bool_]]:
@@ -191,9 +185,8 @@ class VoxelGrid:
         values = np.zeros(n, dtype=np.int32)
         exists = np.zeros(n, dtype=np.bool_)
         if n:
-            k.lookup_cells(
-                self._table, self._block_coords, self._logodds, self._mask, voxels, values, exists
-            )
+            a = self._arrays
+            k.lookup_cells(a.table, a.block_coords, a.logodds, a.mask, voxels, values, exists)
         return values, exists
 
     def cells(
@@ -204,7 +197,8 @@ class VoxelGrid:
         Returns:
             (K, 3) int32 voxels and (K,) int32 log-odds, grouped by block.
         """
-        args = (self._block_coords, self._logodds, self._mask, self.block_count)
+        a = self._arrays
+        args = (a.block_coords, a.logodds, a.mask, self.block_count)
         count = k.gather_cells(
             *args,
             min_logodds,
@@ -234,7 +228,9 @@ class VoxelGrid:
     ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         """Cells in the voxel box [lo, hi), in Bonxai file order; optionally delete them.
 
-        Cost grows with the blocks of the box (hash lookups), not with the whole grid.
+        Cost grows with the blocks of the box (hash lookups), not with the whole grid. A read
+        (``remove=False``) uses buffers of its own, so readers on several threads may call it
+        at once; a removal (the single writer) reuses the grid's buffers.
 
         Returns:
             (K, 3) int32 voxels and (K,) int32 log-odds.
@@ -243,22 +239,25 @@ class VoxelGrid:
         box_hi = np.asarray(hi, dtype=np.int64)
         volume = int(np.prod(np.maximum(box_hi - box_lo, 0)))
         bound = min(volume, self.cell_count)
-        if bound > self._take_voxels.shape[0]:
-            self._take_voxels = np.zeros((bound, 3), dtype=np.int32)
-            self._take_values = np.zeros(bound, dtype=np.int32)
+        buffers = self._take if remove else _take_buffers(0)
+        if bound > buffers[1].shape[0]:
+            buffers = _take_buffers(bound)  # both together: never one bigger than the other
+            if remove:
+                self._take = buffers
+        out_voxels, out_values = buffers
         count = 0
         if bound:
             count = int(
                 k.take_box_ordered(
-                    *self.kernel_arrays,
-                    box_lo,
-                    box_hi,
-                    self._take_voxels,
-                    self._take_values,
-                    remove,
+                    *self.kernel_arrays, box_lo, box_hi, out_voxels, out_values, remove
                 )
             )
-        return self._take_voxels[:count].copy(), self._take_values[:count].copy()
+        return out_voxels[:count].copy(), out_values[:count].copy()
+
+
+def _take_buffers(size: int) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    """(size, 3) voxel and (size,) value output buffers of ``take_box``."""
+    return np.zeros((size, 3), dtype=np.int32), np.zeros(size, dtype=np.int32)
 
 
 def _table_size_for(blocks: int) -> int:

@@ -1,0 +1,69 @@
+"""Inject an exception at one chosen bytecode of chosen functions (interrupt simulation).
+
+Python delivers a ``KeyboardInterrupt`` between two bytecodes of the main thread; running
+a function once per bytecode index with :func:`raise_at_step` and checking the state after
+each failure proves, deterministically, that no interrupt point can break an invariant.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from types import CodeType, FrameType
+from typing import Any
+
+
+class Injected(Exception):  # noqa: N818 - it names what happened, like KeyboardInterrupt
+    """The exception the injector raises (stands in for a KeyboardInterrupt)."""
+
+
+@dataclass
+class Steps:
+    """How many bytecodes of the traced functions ran, and whether the injection fired."""
+
+    executed: int = 0
+    fired: bool = False
+
+
+@contextmanager
+def raise_at_step(functions: list[Callable[..., Any]], step: int) -> Iterator[Steps]:
+    """Raise :class:`Injected` before the ``step``-th bytecode run in ``functions`` (from 0).
+
+    Bytecodes are counted over every call of the given functions (not their callees)
+    while the block runs. ``step < 0`` never fires: a dry run that counts the steps.
+    """
+    codes: set[CodeType] = {f.__code__ for f in functions}
+    steps = Steps()
+
+    def local(frame: FrameType, event: str, arg: object) -> Any:
+        del frame, arg
+        if event == "opcode":
+            if steps.executed == step and not steps.fired:
+                steps.fired = True
+                raise Injected(f"injected at bytecode {step}")
+            steps.executed += 1
+        return local
+
+    def on_call(frame: FrameType, event: str, arg: object) -> Any:
+        del event, arg
+        if frame.f_code in codes:
+            frame.f_trace_opcodes = True
+            frame.f_trace_lines = False
+            return local
+        return None
+
+    previous = sys.gettrace()
+    sys.settrace(on_call)
+    try:
+        yield steps
+    finally:
+        sys.settrace(previous)
+
+
+def count_steps(functions: list[Callable[..., Any]], run: Callable[[], object]) -> int:
+    """Bytecodes ``run()`` executes in ``functions`` (a dry run of :func:`raise_at_step`)."""
+    with raise_at_step(functions, -1) as steps:
+        run()
+    return steps.executed

@@ -1,0 +1,91 @@
+"""VoxelGrid growth is all-or-nothing: an exception at any bytecode leaves a sound grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
+from tests._inject import Injected, count_steps, raise_at_step
+
+
+def assert_sound(grid: VoxelGrid) -> None:
+    """Array sizes agree, the hash table indexes exactly the used blocks, counts match."""
+    arrays = grid._arrays
+    capacities = {a.shape[0] for a in arrays[1:]}
+    assert capacities == {arrays.capacity}, f"per-block arrays differ in size: {capacities}"
+    blocks = grid.block_count
+    assert blocks <= arrays.capacity and 2 * blocks <= arrays.table.shape[0]
+    table = arrays.table
+    used = table[table[:, 3] != k.EMPTY_SLOT]
+    assert sorted(map(tuple, used.tolist())) == sorted(
+        (*map(int, arrays.block_coords[i]), i) for i in range(blocks)
+    )
+    bits = int(np.unpackbits(arrays.mask[:blocks].view(np.uint8)).sum())
+    assert bits == grid.cell_count
+
+
+def random_voxels(rng: np.random.Generator, n: int) -> np.ndarray:
+    flat = rng.choice(200**3, size=n, replace=False)
+    return (
+        np.stack([flat // 40_000, (flat // 200) % 200, flat % 200], axis=1).astype(np.int32) - 100
+    )
+
+
+@pytest.mark.parametrize("extra", [5, 300])  # table only / arrays and table
+def test_grow_interrupted_at_every_bytecode(extra: int) -> None:
+    rng = np.random.default_rng(1)
+    voxels = random_voxels(rng, 400)
+    values = rng.integers(-3_000_000, 3_000_000, 400, dtype=np.int32)
+    more = random_voxels(rng, 1000)
+    more_values = rng.integers(-3_000_000, 3_000_000, 1000, dtype=np.int32)
+    # The helpers grow calls are pure (they return new arrays and touch no state): an
+    # exception inside one is the same as one at its call site, so only grow is stepped.
+    watched = [VoxelGrid.grow]
+
+    def filled() -> VoxelGrid:
+        grid = VoxelGrid(initial_blocks=8)
+        grid.set_cells(voxels, values)
+        grid.grow(grid._arrays.capacity - grid.block_count)  # full: the next grow reallocates
+        return grid
+
+    grid = filled()
+    total = count_steps(watched, lambda: grid.grow(extra))
+    assert total > 20
+    for step in range(total):
+        grid = filled()
+        before = grid._arrays
+        with raise_at_step(watched, step) as steps, pytest.raises(Injected):
+            grid.grow(extra)
+        assert steps.fired
+        if grid._arrays is not before:  # the injection came after the one commit point
+            assert grid._arrays.capacity - grid.block_count >= extra
+        assert_sound(grid)
+        got, exists = grid.lookup(voxels)
+        assert exists.all() and np.array_equal(got, values)
+        grid.set_cells(more, more_values)  # the grid keeps working
+        assert_sound(grid)
+        got, exists = grid.lookup(more)
+        assert exists.all() and np.array_equal(got, more_values)
+
+
+def test_set_cells_interrupted_inside_growth_keeps_grid_sound() -> None:
+    """An interrupt in a growth triggered by ``set_cells``: partial insert, sound grid."""
+    rng = np.random.default_rng(2)
+    voxels = random_voxels(rng, 2000)
+    values = rng.integers(-3_000_000, 3_000_000, 2000, dtype=np.int32)
+    watched = [VoxelGrid.grow, VoxelGrid.set_cells]
+    grid = VoxelGrid(initial_blocks=8)
+    total = count_steps(watched, lambda: grid.set_cells(voxels, values))
+    for step in range(0, total, 3):
+        grid = VoxelGrid(initial_blocks=8)
+        with raise_at_step(watched, step), pytest.raises(Injected):
+            grid.set_cells(voxels, values)
+        assert_sound(grid)
+        got, exists = grid.lookup(voxels)
+        assert np.array_equal(got[exists], values[exists])
+        grid.set_cells(voxels, values)  # finishing the job gives the full grid
+        assert_sound(grid)
+        got, exists = grid.lookup(voxels)
+        assert exists.all() and np.array_equal(got, values)

@@ -10,9 +10,14 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import CodeType, FrameType
 from typing import Any
+
+import numpy as np
+
+from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
 
 
 class Injected(Exception):  # noqa: N818 - it names what happened, like KeyboardInterrupt
@@ -25,6 +30,7 @@ class Steps:
 
     executed: int = 0
     fired: bool = False
+    positions: list[tuple[CodeType, int]] = field(default_factory=list)  # (code, offset)
 
 
 @contextmanager
@@ -38,12 +44,14 @@ def raise_at_step(functions: list[Callable[..., Any]], step: int) -> Iterator[St
     steps = Steps()
 
     def local(frame: FrameType, event: str, arg: object) -> Any:
-        del frame, arg
+        del arg
         if event == "opcode":
             if steps.executed == step and not steps.fired:
                 steps.fired = True
                 raise Injected(f"injected at bytecode {step}")
             steps.executed += 1
+            if step < 0:
+                steps.positions.append((frame.f_code, frame.f_lasti))
         return local
 
     def on_call(frame: FrameType, event: str, arg: object) -> Any:
@@ -67,3 +75,33 @@ def count_steps(functions: list[Callable[..., Any]], run: Callable[[], object]) 
     with raise_at_step(functions, -1) as steps:
         run()
     return steps.executed
+
+
+def first_steps(functions: list[Callable[..., Any]], run: Callable[[], object]) -> list[int]:
+    """For each bytecode of ``functions`` that ``run()`` executes, the step it first runs at.
+
+    Injecting at these steps reaches every instruction the run executes at least once
+    (a loop's later rounds repeat the same instructions).
+    """
+    with raise_at_step(functions, -1) as steps:
+        run()
+    first: dict[tuple[CodeType, int], int] = {}
+    for index, position in enumerate(steps.positions):
+        first.setdefault(position, index)
+    return sorted(first.values())
+
+
+def assert_sound(grid: VoxelGrid) -> None:
+    """Array sizes agree, the hash table indexes exactly the used blocks, counts match."""
+    arrays = grid._arrays
+    capacities = {a.shape[0] for a in arrays[1:]}
+    assert capacities == {arrays.capacity}, f"per-block arrays differ in size: {capacities}"
+    blocks = grid.block_count
+    assert blocks <= arrays.capacity and 2 * blocks <= arrays.table.shape[0]
+    table = arrays.table
+    used = table[table[:, 3] != k.EMPTY_SLOT]
+    assert sorted(map(tuple, used.tolist())) == sorted(
+        (*map(int, arrays.block_coords[i]), i) for i in range(blocks)
+    )
+    bits = int(np.unpackbits(arrays.mask[:blocks].view(np.uint8)).sum())
+    assert bits == grid.cell_count

@@ -771,17 +771,30 @@ class ChunkIO:
             with self._lock:
                 self._internal_errors.append(err)
 
-    def poll(self) -> tuple[list[LoadResult], list[SaveFailure]]:
+    def poll(
+        self, into: list[LoadResult] | None = None
+    ) -> tuple[list[LoadResult], list[SaveFailure]]:
         """Return finished loads and save failures not returned before. Never blocks.
+
+        Args:
+            into: If given, the finished loads are appended to this list in the same step
+                that takes them out of ``ChunkIO`` (no exception can fall between the two
+                and lose them), and the returned load list is empty.
 
         Raises:
             RuntimeError: If a worker job itself crashed (a bug; chained to the exception);
                 the results are then kept for the next call.
         """
+        loads: list[LoadResult] = []
+        failures: list[SaveFailure] = []
         with self._lock:
             internal, self._internal_errors = self._internal_errors, []
             if not internal:  # else results stay for the next poll
-                loads, self._finished = self._finished, []
+                if into is not None:
+                    into.extend(self._finished)
+                    self._finished.clear()
+                else:
+                    loads, self._finished = self._finished, []
                 failures, self._failures = self._failures, []
                 self._finished_keys.clear()
         if internal:

@@ -17,6 +17,13 @@ An insert reads like the algorithm:
 4. integrate the scan into every active chunk (hits win across chunk borders too),
 5. take this scan's share of deactivated chunks out of the grid and hand dirty ones to
    the saver.
+
+Threads and interrupts (docs/threads.md): queries may come from any thread. Each step that
+changes the grid or the chunk bookkeeping holds a readers-writer lock for writing, each
+query holds it for reading, so a query sees the map between two steps, never inside one.
+Every multi-step change leaves a consistent state after any prefix of its steps (an
+exception between two steps loses nothing), and on the main thread an insert, a flush and
+``close`` hold back Ctrl-C until they end (``deferred_sigint``).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -32,7 +40,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rolling_bonxai.chunk_io import ChunkCells, ChunkIO, IOStats, LoadResult
+from rolling_bonxai._interrupts import deferred_sigint
+from rolling_bonxai._rwlock import ReadWriteLock
+from rolling_bonxai.chunk_io import (
+    ChunkCells,
+    ChunkIO,
+    IOStats,
+    LoadResult,
+    UnsavedChunksError,
+)
 from rolling_bonxai.chunks import (
     ChunkCoordinateSystem,
     ChunkTimestamp,
@@ -128,6 +144,9 @@ class _Counters:
     chunks_saved: int = 0
     chunks_loaded: int = 0
     nonfinite_points: int = 0
+
+
+_COUNTER_FIELDS = tuple(_Counters.__dataclass_fields__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,6 +264,7 @@ class RollingOccupancyMap:
         self._last_integrate_s = 0.0
         self._counters = _Counters()
         self._closed = False
+        self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
         log.info(
             "rolling map: resolution %.3f m, chunk %.2f m (%d voxels), policy %s, storage %s",
             p.occupancy.resolution,
@@ -253,6 +273,27 @@ class RollingOccupancyMap:
             self._policy.describe(),
             self._store.root if self._store is not None else "off (sliding window)",
         )
+
+    # ------------------------------------------------------------------ locking
+    @contextmanager
+    def _reading(self) -> Iterator[None]:
+        """Hold the map lock for reading (a query); Ctrl-C cannot leak the lock."""
+        with deferred_sigint():
+            self._lock.acquire_read()
+            try:
+                yield
+            finally:
+                self._lock.release_read()
+
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Hold the map lock for writing (one step that changes the grid or its bookkeeping)."""
+        with deferred_sigint():
+            self._lock.acquire_write()
+            try:
+                yield
+            finally:
+                self._lock.release_write()
 
     # ------------------------------------------------------------------ context
     def __enter__(self) -> RollingOccupancyMap:
@@ -304,15 +345,18 @@ class RollingOccupancyMap:
 
     def active_chunks(self) -> list[ChunkKey]:
         """Chunks in memory, sorted."""
-        return sorted(self._active)
+        with self._reading():
+            return sorted(self._active)
 
     def dirty_chunks(self) -> list[ChunkKey]:
         """Active chunks an update touched since they were loaded or saved, sorted."""
-        return sorted(k for k, dirty in self._active.items() if dirty)
+        with self._reading():
+            return sorted(k for k, dirty in self._active.items() if dirty)
 
     def pending_chunks(self) -> list[ChunkKey]:
         """Chunks whose load is in flight, sorted."""
-        return sorted(self._pending)
+        with self._reading():
+            return sorted(self._pending)
 
     # ------------------------------------------------------------------ updates
     def insert_point_cloud(
@@ -328,6 +372,9 @@ class RollingOccupancyMap:
 
         Returns:
             What the update did.
+
+        Each step holds the map lock for writing (queries from other threads wait between
+        steps); on the main thread a Ctrl-C is held back until the insert ends.
         """
         self._check_open()
         started = time.perf_counter()
@@ -335,14 +382,19 @@ class RollingOccupancyMap:
         sensor = _check_origin(origin)
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
 
-        loaded = self._merge_finished_loads()
-        self._retry_failed_loads()
-        moved = self._transitions.update(sensor)
-        created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
-        integrate_started = time.perf_counter()
-        result = self._integrate(cloud, sensor, range_m)
-        self._last_integrate_s = time.perf_counter() - integrate_started
-        self._drain_evictions(self._eviction_share(moved))
+        with deferred_sigint():
+            with self._writing():
+                loaded = self._merge_finished_loads()
+                self._retry_failed_loads()
+            moved = self._transitions.update(sensor)
+            with self._writing():
+                created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
+            integrate_started = time.perf_counter()
+            with self._writing():
+                result = self._integrate(cloud, sensor, range_m)
+            self._last_integrate_s = time.perf_counter() - integrate_started
+            with self._writing():
+                self._drain_evictions(self._eviction_share(moved))
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -449,18 +501,26 @@ class RollingOccupancyMap:
 
         Dirty ones are handed to the saver. More are taken while the backlog exceeds two
         transitions' worth of chunks, which bounds the memory of chunks on their way out.
+
+        Exception-safe at every step: a chunk's cells are copied and handed to the saver
+        first, the chunk is then marked clean, and only then are its cells removed and the
+        chunk forgotten. Whatever step an exception interrupts, the chunk is either still
+        tracked (and the next call resumes it: at worst the same snapshot is saved twice) or
+        gone from memory with its snapshot in the saver.
         """
         radius = max(self._policy.radius, 1)
         backlog_bound = 2 * (2 * radius + 1) ** 2
         taken = 0
         while self._evicting and (taken < count or len(self._evicting) > backlog_bound):
             key, dirty = next(iter(self._evicting.items()))
-            del self._evicting[key]
             lo, hi = self._coords.chunk_voxel_bounds(key)
-            voxels, values = self._map.grid.take_box(lo, hi, remove=True)
             if dirty and self._io is not None:
+                voxels, values = self._map.grid.take_box(lo, hi, remove=False)
                 self._io.submit_save(key, ChunkCells(voxels, values))
+                self._evicting[key] = False  # saved; only the removal is left
                 self._counters.chunks_saved += 1
+            self._map.grid.take_box(lo, hi, remove=True)
+            del self._evicting[key]
             taken += 1
 
     def _eviction_share(self, transition: bool) -> int:
@@ -485,11 +545,10 @@ class RollingOccupancyMap:
         """
         if self._io is None:
             return 0
-        results, failures = self._io.poll()
+        _, failures = self._io.poll(into=self._ready)  # one step: no result can be lost
         for failure in failures:
             self._counters.failed_saves += 1
             log.error("saving chunk %s failed (kept in memory): %s", failure.key, failure.error)
-        self._ready.extend(results)
         if budget_s is None:
             budget_s = _MAINTENANCE_SHARE * self._last_integrate_s
         deadline = time.perf_counter() + budget_s
@@ -497,11 +556,11 @@ class RollingOccupancyMap:
         self._ready.sort(key=lambda r: r.key != reference)
         merged = 0
         while self._ready and (merged == 0 or time.perf_counter() < deadline):
-            result = self._ready.pop(0)
+            result = self._ready[0]  # forgotten only once merged: an exception retries it
+            if result.key in self._wanted and result.key not in self._active:
+                merged += self._promote(result)
+            self._ready.pop(0)
             self._pending.discard(result.key)
-            if result.key not in self._wanted or result.key in self._active:
-                continue
-            merged += self._promote(result)
         return merged
 
     def _retry_failed_loads(self) -> None:
@@ -561,70 +620,86 @@ class RollingOccupancyMap:
         )
 
     # ------------------------------------------------------------------ queries
+    # Every query holds the map lock for reading: safe from any thread while one inserts.
     def is_occupied(self, points: ArrayLike) -> NDArray[np.bool_]:
         """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory.
 
         "In memory" covers the active chunks and those deactivated but not yet taken out.
         """
-        return self._map.is_occupied(points)
+        with self._reading():
+            return self._map.is_occupied(points)
 
     def is_free(self, points: ArrayLike) -> NDArray[np.bool_]:
         """(N,) bool for (N, 3) map-frame points; False where the chunk is not in memory.
 
         "In memory" covers the active chunks and those deactivated but not yet taken out.
         """
-        return self._map.is_free(points)
+        with self._reading():
+            return self._map.is_free(points)
 
     def is_unknown(self, points: ArrayLike) -> NDArray[np.bool_]:
         """(N,) bool for (N, 3) map-frame points; True where the chunk is not in memory."""
-        return self._map.is_unknown(points)
+        with self._reading():
+            return self._map.is_unknown(points)
 
     def logodds_at(self, voxels: ArrayLike) -> NDArray[np.int32]:
         """(N,) int32 log-odds of (N, 3) voxels; 0 where unknown or not in memory."""
-        return self._map.logodds_at(voxels)
+        with self._reading():
+            return self._map.logodds_at(voxels)
 
     def occupied_voxels(self) -> NDArray[np.int32]:
         """(K, 3) int32 occupied voxels of every chunk in memory (each voxel once)."""
-        return self._map.occupied_voxels()
+        with self._reading():
+            return self._map.occupied_voxels()
 
     def free_voxels(self) -> NDArray[np.int32]:
         """(K, 3) int32 free voxels of every chunk in memory."""
-        return self._map.free_voxels()
+        with self._reading():
+            return self._map.free_voxels()
 
     def cells(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         """Every cell in memory: (K, 3) int32 voxels and (K,) int32 log-odds."""
-        return self._map.cells()
+        with self._reading():
+            return self._map.cells()
 
     def chunk_cells(self, key: ChunkKey) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         """Cells of one active chunk: (K, 3) int32 voxels and (K,) int32 log-odds."""
         lo, hi = self._coords.chunk_voxel_bounds(key)
-        return self._map.grid.take_box(lo, hi, remove=False)
+        with self._reading():
+            return self._map.grid.take_box(lo, hi, remove=False)
 
     def stats(self, full: bool = False) -> RollingStats:
         """Counts over all chunks; ``full`` also classifies every cell (O(cells))."""
-        occupancy = self._map.stats()
-        if full and occupancy.has_data:
-            voxels, values = self._map.cells()
-            occupancy = summarize_cells(
-                occupancy, voxels, values, self._map.options.threshold_logodds
-            )
+        with self._reading():
+            occupancy = self._map.stats()
+            if full and occupancy.has_data:
+                voxels, values = self._map.cells()
+                occupancy = summarize_cells(
+                    occupancy, voxels, values, self._map.options.threshold_logodds
+                )
+            dirty = sum(self._active.values())
+            active = len(self._active)
+            pending = len(self._pending)
+            evicting = len(self._evicting)
+            counters = _Counters(**{f: getattr(self._counters, f) for f in _COUNTER_FIELDS})
+            state = self._transitions.state.name
+            current = self._transitions.reference_chunk
         io = self._io.stats() if self._io is not None else None
-        dirty = sum(self._active.values())
         return RollingStats(
-            active_chunks=len(self._active),
+            active_chunks=active,
             dirty_chunks=dirty,
-            clean_chunks=len(self._active) - dirty,
-            pending_loads=len(self._pending),
-            evicting_chunks=len(self._evicting),
+            clean_chunks=active - dirty,
+            pending_loads=pending,
+            evicting_chunks=evicting,
             pending_saves=len(self._io.pending_saves()) if self._io is not None else 0,
             unsaved_chunks=len(self._io.unsaved_keys()) if self._io is not None else 0,
-            dropped_points=self._counters.dropped_points,
-            corrupt_chunks=self._counters.corrupt_chunks,
-            failed_saves=self._counters.failed_saves,
-            chunks_saved=self._counters.chunks_saved,
-            chunks_loaded=self._counters.chunks_loaded,
-            transition_state=self._transitions.state.name,
-            current_chunk=self._transitions.reference_chunk,
+            dropped_points=counters.dropped_points,
+            corrupt_chunks=counters.corrupt_chunks,
+            failed_saves=counters.failed_saves,
+            chunks_saved=counters.chunks_saved,
+            chunks_loaded=counters.chunks_loaded,
+            transition_state=state,
+            current_chunk=current,
             occupancy=occupancy,
             io=io,
         )
@@ -641,7 +716,8 @@ class RollingOccupancyMap:
         done = True
         if self._io is not None:
             done = self._io.wait_for_loads(timeout_s=timeout_s)
-        self._merge_finished_loads(math.inf)
+        with self._writing():
+            self._merge_finished_loads(math.inf)
         return done
 
     # -------------------------------------------------------------- persistence
@@ -652,35 +728,80 @@ class RollingOccupancyMap:
             True if every save succeeded (always True without I/O).
         """
         self._check_open()
-        self._drain_evictions(len(self._evicting))
-        if self._io is None:
-            return True
-        dirty = self.dirty_chunks()
-        if dirty:
-            for key in dirty:
-                self._io.submit_save(key, ChunkCells(*self.chunk_cells(key)))
-                self._active[key] = False
-                self._counters.chunks_saved += 1
-        self._io.retry_failed_saves()
-        ok = self._io.flush(timeout_s)
-        self._merge_finished_loads(math.inf)
+        with deferred_sigint():
+            with self._writing():
+                self._submit_dirty()
+            if self._io is None:
+                return True
+            self._io.retry_failed_saves()
+            ok = self._io.flush(timeout_s)
+            with self._writing():
+                self._merge_finished_loads(math.inf)
         return ok
+
+    def _submit_dirty(self) -> dict[ChunkKey, Exception]:
+        """Take every deactivated chunk out, hand every dirty one to the saver.
+
+        Each chunk is marked clean only after its snapshot was handed over. A chunk whose
+        snapshot cannot be taken or queued stays dirty; the errors come back by key.
+        """
+        self._drain_evictions(len(self._evicting))
+        errors: dict[ChunkKey, Exception] = {}
+        if self._io is None:
+            return errors
+        for key in sorted(k for k, dirty in self._active.items() if dirty):
+            lo, hi = self._coords.chunk_voxel_bounds(key)
+            try:
+                self._io.submit_save(
+                    key, ChunkCells(*self._map.grid.take_box(lo, hi, remove=False))
+                )
+            except Exception as err:  # reported by close(); the others are still saved
+                log.error("could not queue the save of chunk %s: %s", key, err)
+                errors[key] = err
+                continue
+            self._active[key] = False
+            self._counters.chunks_saved += 1
+        return errors
 
     def close(self) -> None:
         """Save every dirty chunk, wait for all saves and stop the workers (idempotent).
 
+        Always ends (``ChunkIO.close`` gives up on a disk that makes no progress), saves
+        what it can, and on the main thread holds back Ctrl-C until it is done.
+
         Raises:
-            StorageError: if some chunks could not be written; they are named.
+            UnsavedChunksError: (a ``StorageError``) if some chunks could not be written;
+                it names them and says why.
         """
         if self._closed:
             return
+        with deferred_sigint(), self._writing():
+            if self._closed:
+                return
+            errors: dict[ChunkKey, Exception] = {}
+            try:
+                errors = self._submit_dirty()
+            finally:
+                self._closed = True
+                if self._io is not None:
+                    self._close_io(errors)
+
+    def _close_io(self, errors: dict[ChunkKey, Exception]) -> None:
+        """Close the I/O; raise one error naming every chunk that is not on disk."""
+        assert self._io is not None
         try:
-            if self._io is not None:
-                self.flush()
-        finally:
-            self._closed = True
-            if self._io is not None:
-                self._io.close()
+            self._io.close()
+        except UnsavedChunksError as err:
+            if not errors:
+                raise
+            keys = err.keys | frozenset(errors)
+            queued = "; ".join(f"{k}: {e}" for k, e in sorted(errors.items()))
+            raise UnsavedChunksError(f"{err}; not even queued: {queued}", keys) from err
+        if errors:
+            queued = "; ".join(f"{k}: {e}" for k, e in sorted(errors.items()))
+            message = f"{len(errors)} chunk(s) could not be queued for saving: {queued}"
+            log.error("%s", message)
+            raise UnsavedChunksError(message, frozenset(errors))
 
     def __del__(self) -> None:
         dirty = sum(getattr(self, "_active", {}).values())

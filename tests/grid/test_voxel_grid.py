@@ -2,28 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
-from rolling_bonxai.grid import _kernels as k
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
-from tests._inject import Injected, count_steps, raise_at_step
-
-
-def assert_sound(grid: VoxelGrid) -> None:
-    """Array sizes agree, the hash table indexes exactly the used blocks, counts match."""
-    arrays = grid._arrays
-    capacities = {a.shape[0] for a in arrays[1:]}
-    assert capacities == {arrays.capacity}, f"per-block arrays differ in size: {capacities}"
-    blocks = grid.block_count
-    assert blocks <= arrays.capacity and 2 * blocks <= arrays.table.shape[0]
-    table = arrays.table
-    used = table[table[:, 3] != k.EMPTY_SLOT]
-    assert sorted(map(tuple, used.tolist())) == sorted(
-        (*map(int, arrays.block_coords[i]), i) for i in range(blocks)
-    )
-    bits = int(np.unpackbits(arrays.mask[:blocks].view(np.uint8)).sum())
-    assert bits == grid.cell_count
+from tests._inject import Injected, assert_sound, count_steps, raise_at_step
 
 
 def random_voxels(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -75,7 +60,7 @@ def test_set_cells_interrupted_inside_growth_keeps_grid_sound() -> None:
     rng = np.random.default_rng(2)
     voxels = random_voxels(rng, 2000)
     values = rng.integers(-3_000_000, 3_000_000, 2000, dtype=np.int32)
-    watched = [VoxelGrid.grow, VoxelGrid.set_cells]
+    watched: list[Callable[..., object]] = [VoxelGrid.grow, VoxelGrid.set_cells]
     grid = VoxelGrid(initial_blocks=8)
     total = count_steps(watched, lambda: grid.set_cells(voxels, values))
     for step in range(0, total, 3):

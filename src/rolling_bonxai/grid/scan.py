@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid._threading import parallel_launch
 from rolling_bonxai.grid.logodds import OccupancyOptions
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
 
@@ -220,16 +221,17 @@ def apply_scan(
         )
         run_serial(endpoints_only=False)  # rays that needed new blocks
     touched, endpoint_mask, mask, logodds = grid.apply_arrays
-    created, changed = k.apply_ray_misses(
-        grid.scan_scratch[1],
-        int(progress[2]),
-        touched,
-        endpoint_mask,
-        mask,
-        logodds,
-        options.miss_logodds,
-        options.clamp_min_logodds,
-    )
+    with parallel_launch():
+        created, changed = k.apply_ray_misses(
+            grid.scan_scratch[1],
+            int(progress[2]),
+            touched,
+            endpoint_mask,
+            mask,
+            logodds,
+            options.miss_logodds,
+            options.clamp_min_logodds,
+        )
     grid.add_cells(int(created))
     counters[k.COUNT_CHANGED] += changed
     return ScanResult(
@@ -262,13 +264,14 @@ def _mark_rays_in_parallel(
     shadow_count = np.zeros(1, dtype=np.int64)
     dirty_shadow = np.zeros_like(dirty)
     visited = np.zeros(2, dtype=np.int64)
-    k.mark_rays_two_way(
-        table, block_coords, logodds, mask, meta,
-        endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id, n, offset,
-        active, lut_lo, dirty, dirty_shadow,
-        touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
-        shadow, shadow_scan, shadow_blocks, shadow_count, visited,
-    )  # fmt: skip
+    with parallel_launch():
+        k.mark_rays_two_way(
+            table, block_coords, logodds, mask, meta,
+            endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id, n, offset,
+            active, lut_lo, dirty, dirty_shadow,
+            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+            shadow, shadow_scan, shadow_blocks, shadow_count, visited,
+        )  # fmt: skip
     k.merge_shadow(
         touched, endpoint_mask, touched_scan, scan_blocks, progress,
         shadow, shadow_blocks, int(shadow_count[0]), scan_id,

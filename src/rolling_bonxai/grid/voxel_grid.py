@@ -160,7 +160,19 @@ class VoxelGrid:
         grown = old
         if needed > old.capacity:
             capacity = max(needed, old.capacity * _GROWTH)
-            grown = _GridArrays(old.table, *(_regrow(a, capacity, used) for a in old[1:]))
+            grown = _GridArrays(
+                old.table,
+                _regrow(old.block_coords, capacity, used),
+                _regrow(old.logodds, capacity, used),
+                _regrow(old.mask, capacity, used),
+                _regrow(old.touched, capacity, used),
+                _regrow(old.touched_scan, capacity, used),
+                _regrow(old.endpoint_mask, capacity, used),
+                _regrow(old.scan_blocks, capacity, used),
+                _regrow(old.shadow, capacity, used),
+                _regrow(old.shadow_scan, capacity, used),
+                _regrow(old.shadow_blocks, capacity, used),
+            )
         table_size = _table_size_for(needed)
         if table_size > old.table.shape[0]:
             table = np.full(

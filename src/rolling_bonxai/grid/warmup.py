@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from numpy.typing import NDArray
 
-from rolling_bonxai.grid import _kernels
+from rolling_bonxai.grid import _kernels, _threading
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.grid.rays import ray_voxels
 from rolling_bonxai.grid.scan import _PARALLEL_MIN_RAYS, ChunkFilter
 
 __all__ = ["warmup"]
+
+log = logging.getLogger(__name__)
 
 
 def _frozen(array: NDArray[np.int32]) -> NDArray[np.int32]:
@@ -27,11 +31,13 @@ def warmup() -> None:
     Covers the scan update (with and without the chunk filter, serial and two-thread ray
     marking), queries, extraction,
     eviction, the Bonxai encoder and decoder, for writable and read-only inputs alike (the
-    I/O workers hand read-only arrays around).
+    I/O workers hand read-only arrays around). Logs numba's threading layer, known after
+    the first parallel kernel (see ``grid._threading``).
     """
     points = np.array([[1.0, 0.2, 0.1], [0.1, 3.0, 0.2], [9.0, 0.0, 0.0]])
     occupancy = OccupancyMap(0.5)
     occupancy.insert_point_cloud(points, (0.0, 0.0, 0.0), 5.0)
+    log.info("warmup: numba threading layer %s", _threading.threading_layer())
     chunk_filter = ChunkFilter(
         voxels_per_chunk=4,
         offset=2,

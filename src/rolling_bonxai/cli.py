@@ -110,10 +110,18 @@ def _mapped_errors() -> Iterator[None]:
 
 
 class _StopSignals:
-    """SIGINT/SIGTERM handlers: the first one requests a clean stop, a second one interrupts."""
+    """SIGINT/SIGTERM handlers that only set flags, checked by the run between scans.
+
+    The first signal requests a clean stop (finish the scan, close the map: every dirty
+    chunk is saved). A second one requests "stop now": skip whatever work is left (the
+    revisit check, pictures) and still close and save. No signal ever raises inside library
+    code, and closing always ends (it gives up on a disk that makes no progress, naming
+    the chunks it could not save), so no handler needs to break out of it.
+    """
 
     def __init__(self) -> None:
         self.signum: int | None = None
+        self.count = 0
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _StopSignals:
@@ -127,9 +135,14 @@ class _StopSignals:
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         del frame
-        if self.signum is not None:
-            raise KeyboardInterrupt
-        self.signum = signum
+        self.count += 1
+        if self.signum is None:
+            self.signum = signum
+
+    @property
+    def now(self) -> bool:
+        """Whether a second signal asked to stop at once (still closing and saving)."""
+        return self.count >= 2
 
     def requested(self) -> bool:
         """Whether a stop was requested."""
@@ -420,19 +433,22 @@ def replay(
 def _run_stoppable(
     err: Console, stop: _StopSignals, quiet: bool, run: Callable[..., _RunResult]
 ) -> _RunResult:
-    """Run a mapping job with a progress bar; a second interrupt stops it at once."""
+    """Run a mapping job with a progress bar; signals stop it at the next safe point."""
     try:
         with _ProgressBar(err, enabled=not quiet) as bar:
-            return run(
+            result = run(
                 on_scan=bar.update,
                 notify=lambda msg: err.print(msg, highlight=False),
                 should_stop=stop.requested,
             )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # only if one arrived before our handlers were installed
+        err.print("interrupted: what was in memory was saved", highlight=False)
+        raise typer.Exit(stop.exit_code) from None
+    if stop.now:
         err.print(
             "interrupted twice: stopped at once; what was in memory was saved", highlight=False
         )
-        raise typer.Exit(stop.exit_code) from None
+    return result
 
 
 def _threshold_logodds(probability: float) -> int:

@@ -63,3 +63,18 @@ def test_double_sigint_stops_at_once_and_saves_everything(tmp_path: Path) -> Non
         path = out / "chunks" / "_".join(map(str, info.key))
         decode_cells((path / f"{path.name}.chunk").read_bytes())
     assert not list((out / "chunks").rglob("*.rbtmp"))
+
+
+def test_stop_signals_only_set_flags() -> None:
+    from rolling_bonxai.cli import _StopSignals
+
+    before = signal.getsignal(signal.SIGINT)
+    with _StopSignals() as stop:
+        assert not stop.requested() and not stop.now
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested() and not stop.now
+        os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt: a flag
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.now and stop.count == 3
+        assert stop.exit_code == 130  # the first signal names the exit code
+    assert signal.getsignal(signal.SIGINT) is before

@@ -68,13 +68,23 @@ def test_double_sigint_stops_at_once_and_saves_everything(tmp_path: Path) -> Non
 def test_stop_signals_only_set_flags() -> None:
     from rolling_bonxai.cli import _StopSignals
 
-    before = signal.getsignal(signal.SIGINT)
-    with _StopSignals() as stop:
-        assert not stop.requested() and not stop.now
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with _StopSignals() as quiet:
+            pass
+        assert not quiet.requested()
+        assert signal.getsignal(signal.SIGINT) is before[signal.SIGINT]  # restored
+        with _StopSignals() as stop:
+            assert not stop.requested() and not stop.now
+            os.kill(os.getpid(), signal.SIGINT)
+            assert stop.requested() and not stop.now
+            os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt: a flag
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert stop.now and stop.count == 3
+            assert stop.exit_code == 130  # the first signal names the exit code
+        # stopping: the command only reports and exits, late signals are ignored
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
         os.kill(os.getpid(), signal.SIGINT)
-        assert stop.requested() and not stop.now
-        os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt: a flag
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert stop.now and stop.count == 3
-        assert stop.exit_code == 130  # the first signal names the exit code
-    assert signal.getsignal(signal.SIGINT) is before
+    finally:
+        for signum, handler in before.items():
+            signal.signal(signum, handler)

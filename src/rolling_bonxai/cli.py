@@ -130,8 +130,10 @@ class _StopSignals:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        # After a stop the command only reports and exits: a late signal must not turn the
+        # exit code 130/143 into a KeyboardInterrupt, so signals are ignored from here on.
         for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
+            signal.signal(signum, signal.SIG_IGN if self.signum is not None else handler)
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         del frame

@@ -89,7 +89,7 @@ def _clean(out: Path, scans: int, hang_s: float) -> Cells:
     return _cells(out / "chunks")
 
 
-def double_sigint(trials: int, hang_s: float, baseline: int, seed: int) -> None:
+def double_sigint(trials: int, hang_s: float, baseline: int, seed: int, touched_max: int) -> None:
     rng = random.Random(seed)
     hangs = bad_exit = corrupt = differ = 0
     differing_chunks: list[int] = []
@@ -100,7 +100,7 @@ def double_sigint(trials: int, hang_s: float, baseline: int, seed: int) -> None:
             out = Path(tmp) / f"run{trial}"
             proc = _demo(out)
             touched = out / "touched_chunks.txt"
-            wanted = rng.randint(20, 200)  # chunks touched before the first Ctrl-C
+            wanted = rng.randint(20, touched_max)  # chunks touched before the first Ctrl-C
             deadline = time.monotonic() + hang_s
             while time.monotonic() < deadline and proc.poll() is None:
                 if touched.is_file() and len(touched.read_text().splitlines()) >= wanted:
@@ -158,11 +158,14 @@ def main() -> None:
     s.add_argument("--hang-s", type=float, default=180.0)
     s.add_argument("--baseline", type=int, default=3, help="clean-vs-clean pairs")
     s.add_argument("--seed", type=int, default=7)
+    s.add_argument(
+        "--touched-max", type=int, default=200, help="first Ctrl-C after 20..N touched chunks"
+    )
     args = parser.parse_args()
     if args.command == "kill9":
         kill9(args.trials)
     else:
-        double_sigint(args.trials, args.hang_s, args.baseline, args.seed)
+        double_sigint(args.trials, args.hang_s, args.baseline, args.seed, args.touched_max)
 
 
 if __name__ == "__main__":

@@ -122,15 +122,21 @@ def main() -> None:
     if config.get("service"):
         # rclpy (Fast DDS) client -> our plain-DDS service: the request is served, the reply
         # is expected to be dropped by Fast DDS (no related_sample_identity); recorded as is
+        # A request sent before the service's reader has matched is lost, as with any DDS
+        # writer: like a real client, call again until the node says it was served.
         client = node.create_client(Trigger, "/rolling_bonxai/clean_memory")
         if client.wait_for_service(timeout_sec=10.0):
-            future = client.call_async(Trigger.Request())
-            end = time.monotonic() + 3.0
-            while not future.done() and time.monotonic() < end:
-                rclpy.spin_once(node, timeout_sec=0.05)
-            if future.done():
-                service_reply = bool(future.result().success)
-        _wait_line("service")
+            while True:
+                future = client.call_async(Trigger.Request())
+                end = time.monotonic() + 3.0
+                while not future.done() and time.monotonic() < end:
+                    rclpy.spin_once(node, timeout_sec=0.05)
+                if future.done():
+                    service_reply = bool(future.result().success)
+                if _wait_line("service") == "next":
+                    break
+        else:
+            _wait_line("service")
     voxels.clear()
     markers.clear()
     deadline = time.monotonic() + 15.0

@@ -146,6 +146,7 @@ def main() -> None:
     )
     assert peer.stdin is not None and peer.stdout is not None
     dirty_before_clean: list[int] = []
+    served_by_topic = [0]
     for line in peer.stdout:
         words = line.split()
         if words[:1] == ["done"]:
@@ -157,11 +158,13 @@ def main() -> None:
         if label == "bad":
             ok = _wait(lambda: core_counters.bad_clouds >= 1, 3.0)
         elif label == "service":
-            ok = _wait(lambda: counters.clean_requests >= 2, 3.0)
+            ok = _wait(lambda: counters.clean_requests > served_by_topic[-1], 3.0)
         elif label == "clean":
             with node.locked():
                 dirty_before_clean.append(len(node.core.map.dirty_chunks()))
             ok = _wait(lambda: counters.clean_requests >= 1, 3.0)
+            time.sleep(0.2)  # let repeated topic requests in flight land before counting
+            served_by_topic.append(counters.clean_requests)
         else:
             want = int(label) + 1
             ok = _wait(lambda want=want: core_counters.clouds_mapped >= want, 5.0)  # type: ignore[misc]
@@ -172,6 +175,7 @@ def main() -> None:
     log.info("peer exited with %s", peer_rc)
     with node.locked():
         dirty_after_clean = len(node.core.map.dirty_chunks())
+    served_before_bare_client = counters.clean_requests
     service_reply = _call_clean_memory_service(side)
     time.sleep(0.5)
     stats = {}
@@ -187,6 +191,8 @@ def main() -> None:
             "samples_malformed": counters.samples_malformed,
             "tf_messages": counters.tf_messages,
             "clean_requests": counters.clean_requests,
+            "clean_requests_before_bare_client": served_before_bare_client,
+            "clean_requests_by_topic": served_by_topic[-1],
             "published": counters.published,
         },
         "stats": stats,

@@ -84,7 +84,12 @@ def test_rclpy_peer_publishes_clouds_and_receives_the_map(
     assert reply is not None, "no reply from /rolling_bonxai/clean_memory"
     assert reply["success"] is True
     assert "memory cleanup completed" in reply["message"]
-    assert result["node"]["clean_requests"] == 3
+    node = result["node"]
+    # one request from the topic, then the rclpy client's (retried until served), then one
+    # from the bare DDS client
+    assert node["clean_requests_by_topic"] >= 1
+    assert node["clean_requests_before_bare_client"] > node["clean_requests_by_topic"]
+    assert node["clean_requests"] == node["clean_requests_before_bare_client"] + 1
 
 
 def _disk_voxels(root: Path, params: RollingParams) -> set[tuple[int, ...]]:

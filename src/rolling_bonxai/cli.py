@@ -594,6 +594,96 @@ def _threshold_logodds(probability: float) -> int:
 
 
 @app.command()
+def node(
+    params: Annotated[
+        Path | None,
+        typer.Option(
+            help="ROS 2 parameters YAML (the C++ node's own file loads as is); default: the "
+            "defaults."
+        ),
+    ] = None,
+    set_values: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a parameter: KEY=VALUE with the dotted key of dump-params "
+            "(repeatable; applied after --params).",
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Chunk store folder; sets rolling.storage.full_save_folder_path and turns "
+            "rolling.asyncio.enable_io on."
+        ),
+    ] = None,
+    domain_id: Annotated[
+        int | None,
+        typer.Option(
+            help="ROS_DOMAIN_ID to join (default: the ROS_DOMAIN_ID variable, else 0).",
+            min=0,
+            max=232,
+        ),
+    ] = None,
+    foxglove: FoxgloveOption = None,
+    mcap: McapOption = None,
+) -> None:
+    """Run the live ROS 2 mapping node, with no ROS installation (Cyclone DDS).
+
+    Subscribes to topic_in (PointCloud2, SensorDataQoS), /tf and /tf_static; publishes the
+    original's five /rolling_bonxai/* topics and serves /rolling_bonxai/clean_memory (also as
+    the topic /rolling_bonxai/clean_memory_request). ros2 node list shows it as
+    rolling_bonxai_server_node. Ctrl-C or SIGTERM stops it after saving every chunk (exit
+    130 / 143). Needs rolling-bonxai[ros].
+    """
+    import threading
+    import time
+
+    from rolling_bonxai.errors import RosError
+
+    err = _stderr()
+    with _mapped_errors():
+        overrides = _parse_set(set_values or [])
+        if out is not None:
+            overrides["rolling.storage.full_save_folder_path"] = str(out)
+            overrides["rolling.asyncio.enable_io"] = True
+        rolling_params = _load_params(params, overrides)
+        try:
+            from rolling_bonxai.adapters.ros2.node import run_node
+        except ImportError as error:
+            raise RosError(
+                f"the live node needs cyclonedds ({error}): install rolling-bonxai[ros]"
+            ) from None
+        from rolling_bonxai.replay import startup_warnings
+
+        for note in startup_warnings(rolling_params):
+            err.print(note, highlight=False)
+        stop_event = threading.Event()
+        with _StopSignals() as stop, _viewer(err, foxglove, mcap) as sinks:
+
+            def watch(running: Any) -> None:
+                """Turn a stop request into the node's stop event; drive the live view."""
+                while not stop_event.wait(0.1):
+                    if stop.requested():
+                        stop_event.set()
+                    for sink in sinks:
+                        sink.write_outputs(running.core, [], time.time_ns())
+
+            def started(running: Any) -> None:
+                err.print(
+                    f"rolling_bonxai_server_node is running: {rolling_params.topic_in} in, "
+                    "/rolling_bonxai/* out; Ctrl-C stops it and saves every chunk",
+                    highlight=False,
+                )
+                threading.Thread(target=watch, args=(running,), daemon=True).start()
+
+            run_node(rolling_params, stop_event, domain_id=domain_id, on_started=started)
+    if stop.requested():
+        err.print("stopped: every chunk was saved", highlight=False)
+        raise typer.Exit(stop.exit_code)
+
+
+@app.command()
 def inspect(
     folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
     as_json: Annotated[

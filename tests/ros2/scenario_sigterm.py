@@ -1,4 +1,5 @@
-"""In a network namespace: ``python -m rolling_bonxai.adapters.ros2`` fed over DDS, then SIGTERM.
+"""In a network namespace: the node (``python -m rolling_bonxai.adapters.ros2``, or the CLI's
+``rolling-bonxai node`` when the config has ``cli`` arguments) fed over DDS, then SIGTERM.
 
 A cyclonedds participant publishes the scene's TF and clouds (paced on the node's
 ``total_insertions``), then the node process gets SIGTERM. The result file holds its exit
@@ -60,9 +61,12 @@ def main() -> None:
     params_file = work / "params.yaml"
     params_file.write_text(dump_params(params))
     domain = int(config["domain"])
+    if config.get("cli"):  # the command users run, with the live view recorded to MCAP
+        argv = ["-m", "rolling_bonxai", "node", "--params", str(params_file), *config["cli"]]
+    else:
+        argv = ["-m", "rolling_bonxai.adapters.ros2", "--params", str(params_file)]
     node = subprocess.Popen(
-        [sys.executable, "-m", "rolling_bonxai.adapters.ros2", "--params", str(params_file)],
-        env={**os.environ, "ROS_DOMAIN_ID": str(domain)},
+        [sys.executable, *argv], env={**os.environ, "ROS_DOMAIN_ID": str(domain)}
     )
     dp = DomainParticipant(domain)
     try:

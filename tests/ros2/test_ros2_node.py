@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from rolling_bonxai.adapters.ros2.wire import type_hash
 from rolling_bonxai.config import RollingParams
@@ -118,6 +119,33 @@ def test_sigterm_saves_every_chunk(netns: NetNs, tmp_path: Path) -> None:
     assert final, "the node published no final snapshot"
     # every occupied voxel the node held at SIGTERM is in the chunk files, and nothing else
     assert _disk_voxels(store, scene_params(store)) == final
+
+
+def test_cli_node_stops_on_sigterm_saving_every_chunk_and_records_the_view(
+    netns: NetNs, tmp_path: Path
+) -> None:
+    pytest.importorskip("foxglove")
+    from mcap.reader import make_reader
+
+    store, view = tmp_path / "chunks", tmp_path / "view.mcap"
+    result = netns.scenario(
+        "scenario_sigterm.py",
+        {
+            "n": N_CLOUDS,
+            "points": POINTS,
+            "domain": 4,
+            "store": str(store),
+            "cli": ["--mcap", str(view)],
+        },
+        tmp_path,
+        timeout_s=150,
+    )
+    assert result["rc"] == 128 + 15
+    final = voxel_set(result["final_voxels"], RESOLUTION)
+    assert final and _disk_voxels(store, scene_params(store)) == final
+    with view.open("rb") as f:
+        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
+    assert {"/rolling_bonxai/occupied_voxels", "/rolling_bonxai/chunk_markers"} <= topics
 
 
 def test_rclpy_backend_maps_clouds_in_frame_id_and_serves_the_trigger(

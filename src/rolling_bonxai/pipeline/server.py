@@ -192,9 +192,10 @@ class ServerCore:
 
     def trajectory(self) -> NDArray[np.float64]:
         """(K, 3) float64 sensor positions of the mapped clouds (the latest 100k), metres."""
-        if not self._trajectory.positions:
+        positions = self._trajectory.positions.copy()  # one atomic copy: safe from any thread
+        if not positions:
             return np.zeros((0, 3), dtype=np.float64)
-        return np.asarray(self._trajectory.positions, dtype=np.float64)
+        return np.asarray(positions, dtype=np.float64)
 
     # ------------------------------------------------------------------- inputs
     def on_tf_message(self, message: Any, *, static: bool) -> None:

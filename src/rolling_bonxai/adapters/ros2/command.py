@@ -81,9 +81,12 @@ def node_command(
     previous: dict[int, Any] = {}
 
     def handle(signum: int, frame: FrameType | None) -> None:
+        # Signals only set flags: closing always ends (it gives up on a disk that makes no
+        # progress and names what it could not save), so a second signal has nothing to cut.
         del frame
         if received:
-            raise KeyboardInterrupt
+            log.warning("signal %d: already stopping; saving every dirty chunk", signum)
+            return
         received.append(signum)
         log.info("signal %d: stopping the node, saving every dirty chunk", signum)
         stop.set()

@@ -267,6 +267,46 @@ def _interrupted_message(console: Console, summary: RunSummary, code: int) -> No
 
 
 # --------------------------------------------------------------------------------------------
+# options shared by the mapping commands
+
+ParamsOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="ROS 2 parameters YAML (the C++ node's own file loads as is; see dump-params); "
+        "default: the defaults."
+    ),
+]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="Override a parameter without writing a YAML: KEY=VALUE with the dotted key of "
+        "dump-params, e.g. --set rolling.coordinate_system.chunk_size=4.0 (repeatable; "
+        "applied after --params).",
+    ),
+]
+OutOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="Chunk store folder; sets rolling.storage.full_save_folder_path and turns "
+        "rolling.asyncio.enable_io on."
+    ),
+]
+
+
+def _mapping_params(
+    params: Path | None, set_values: list[str] | None, out: Path | None, **extra: object
+) -> RollingParams:
+    """--params, then --set, then --out (and command-specific overrides)."""
+    overrides = _parse_set(set_values or [])
+    if out is not None:
+        overrides["rolling.storage.full_save_folder_path"] = str(out)
+        overrides["rolling.asyncio.enable_io"] = True
+    overrides.update(extra)
+    return _load_params(params, overrides)
+
+
+# --------------------------------------------------------------------------------------------
 # the live viewer
 
 FoxgloveOption = Annotated[
@@ -427,26 +467,9 @@ def replay(
             exists=True,
         ),
     ],
-    params: Annotated[
-        Path | None,
-        typer.Option(help="ROS 2 parameters YAML (see dump-params); default: the defaults."),
-    ] = None,
-    set_values: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--set",
-            help="Override a parameter without writing a YAML: KEY=VALUE with the dotted "
-            "key of dump-params, e.g. --set rolling.coordinate_system.chunk_size=4.0 "
-            "(repeatable; applied after --params).",
-        ),
-    ] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            help="Chunk store folder; sets rolling.storage.full_save_folder_path and turns "
-            "rolling.asyncio.enable_io on."
-        ),
-    ] = None,
+    params: ParamsOption = None,
+    set_values: SetOption = None,
+    out: OutOption = None,
     topic: Annotated[
         str | None,
         typer.Option(
@@ -497,13 +520,8 @@ def replay(
 
     err, console = _stderr(), _stdout()
     with _mapped_errors():
-        overrides = _parse_set(set_values or [])
-        if out is not None:
-            overrides["rolling.storage.full_save_folder_path"] = str(out)
-            overrides["rolling.asyncio.enable_io"] = True
-        if max_range is not None:
-            overrides["sensor_model.max_range"] = max_range
-        rolling_params = _load_params(params, overrides)
+        extra = {} if max_range is None else {"sensor_model.max_range": max_range}
+        rolling_params = _mapping_params(params, set_values, out, **extra)
         config = ReplayConfig(
             paths=paths,
             params=rolling_params,
@@ -595,28 +613,9 @@ def _threshold_logodds(probability: float) -> int:
 
 @app.command()
 def node(
-    params: Annotated[
-        Path | None,
-        typer.Option(
-            help="ROS 2 parameters YAML (the C++ node's own file loads as is); default: the "
-            "defaults."
-        ),
-    ] = None,
-    set_values: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--set",
-            help="Override a parameter: KEY=VALUE with the dotted key of dump-params "
-            "(repeatable; applied after --params).",
-        ),
-    ] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            help="Chunk store folder; sets rolling.storage.full_save_folder_path and turns "
-            "rolling.asyncio.enable_io on."
-        ),
-    ] = None,
+    params: ParamsOption = None,
+    set_values: SetOption = None,
+    out: OutOption = None,
     domain_id: Annotated[
         int | None,
         typer.Option(
@@ -643,11 +642,7 @@ def node(
 
     err = _stderr()
     with _mapped_errors():
-        overrides = _parse_set(set_values or [])
-        if out is not None:
-            overrides["rolling.storage.full_save_folder_path"] = str(out)
-            overrides["rolling.asyncio.enable_io"] = True
-        rolling_params = _load_params(params, overrides)
+        rolling_params = _mapping_params(params, set_values, out)
         try:
             from rolling_bonxai.adapters.ros2.node import run_node
         except ImportError as error:

@@ -12,14 +12,16 @@ Both sides use the same parameters (5 cm voxels and the original's default windo
 - *API*: the same clouds, decoded and transformed beforehand (not timed), inserted with
   ``RollingOccupancyMap.insert_point_cloud``; only the inserts and the final close are timed.
 
-The ratio replay / API is what decoding, TF and dispatch add (target <= 1.15). Medians of
-``--runs`` runs, alternating the two sides; the machine is noisy.
+The ratio replay / API is what decoding, TF and dispatch add (target <= 1.15), as wall time
+and as process CPU time (workers included; steadier when other jobs share the machine).
+Medians of ``--runs`` runs, alternating the two sides; the machine is noisy.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import sys
@@ -68,18 +70,22 @@ def prepared_inserts(bag: Path, scans: int | None) -> list[tuple[np.ndarray, np.
     return inserts
 
 
-def time_replay(bag: Path, params: RollingParams, scans: int | None) -> tuple[float, int]:
-    started = time.perf_counter()
+def time_replay(bag: Path, params: RollingParams, scans: int | None) -> tuple[float, float, int]:
+    """(wall s, process CPU s, clouds mapped) of a whole replay."""
+    started, cpu = time.perf_counter(), time.process_time()
     result = run_replay(ReplayConfig([bag], params, max_scans=scans))
-    return time.perf_counter() - started, result.summary.scans
+    return time.perf_counter() - started, time.process_time() - cpu, result.summary.scans
 
 
-def time_api(inserts: list[tuple[np.ndarray, np.ndarray]], params: RollingParams) -> float:
-    started = time.perf_counter()
+def time_api(
+    inserts: list[tuple[np.ndarray, np.ndarray]], params: RollingParams
+) -> tuple[float, float]:
+    """(wall s, process CPU s) of the same inserts through the API."""
+    started, cpu = time.perf_counter(), time.process_time()
     with RollingOccupancyMap(params, deterministic=True) as rm:
         for points, origin in inserts:
             rm.insert_point_cloud(points, origin)
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu
 
 
 def main() -> int:
@@ -89,6 +95,8 @@ def main() -> int:
     n_points = sum(p.shape[0] for p, _ in inserts)
     replay_s: list[float] = []
     api_s: list[float] = []
+    replay_cpu: list[float] = []
+    api_cpu: list[float] = []
     for run in range(args.runs):
         for side in ("replay", "api") if run % 2 == 0 else ("api", "replay"):
             root = Path(tempfile.mkdtemp(prefix=f"bench_replay_{side}_"))
@@ -102,14 +110,18 @@ def main() -> int:
             )
             try:
                 if side == "replay":
-                    seconds, mapped = time_replay(args.bag, params, args.scans)
+                    seconds, cpu, mapped = time_replay(args.bag, params, args.scans)
                     assert mapped == len(inserts), (mapped, len(inserts))
                     replay_s.append(seconds)
+                    replay_cpu.append(cpu)
                 else:
-                    api_s.append(time_api(inserts, params))
+                    seconds, cpu = time_api(inserts, params)
+                    api_s.append(seconds)
+                    api_cpu.append(cpu)
             finally:
                 shutil.rmtree(root, ignore_errors=True)
-            print(f"run {run} {side}: {(replay_s if side == 'replay' else api_s)[-1]:.2f} s")
+            wall, cpu = (replay_s, replay_cpu) if side == "replay" else (api_s, api_cpu)
+            print(f"run {run} {side}: {wall[-1]:.2f} s wall, {cpu[-1]:.2f} s CPU")
     replay_med = statistics.median(replay_s)
     api_med = statistics.median(api_s)
     result = {
@@ -119,13 +131,19 @@ def main() -> int:
         "resolution_m": args.resolution,
         "replay_s": replay_s,
         "api_s": api_s,
+        "replay_cpu_s": replay_cpu,
+        "api_cpu_s": api_cpu,
         "replay_clouds_per_s": len(inserts) / replay_med,
         "replay_over_api": replay_med / api_med,
+        "replay_over_api_cpu": statistics.median(replay_cpu) / statistics.median(api_cpu),
+        "load_average": os.getloadavg(),
     }
     print(
         f"{len(inserts)} clouds, {n_points:,} points at {args.resolution:g} m: replay "
         f"{replay_med:.2f} s ({len(inserts) / replay_med:.1f} clouds/s), API {api_med:.2f} s, "
-        f"replay / API = {replay_med / api_med:.3f} (medians of {args.runs})"
+        f"replay / API = {replay_med / api_med:.3f} wall, "
+        f"{result['replay_over_api_cpu']:.3f} CPU (medians of {args.runs}; "
+        f"load average {os.getloadavg()[0]:.1f})"
     )
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -3,6 +3,7 @@
 Usage (from the repository root, with ``PYTHONPATH=src:.``):
     .venv/bin/python benchmarks/bench_interrupts.py kill9 --trials 100
     .venv/bin/python benchmarks/bench_interrupts.py double-sigint --trials 50
+    .venv/bin/python benchmarks/bench_interrupts.py double-sigint-replay /tmp/hku_bag --trials 50
 
 ``kill9`` runs the crash test of ``tests/test_crash_safety.py`` with ``--trials`` kills
 (SIGKILL at a random instant while chunks are saved; every chunk file afterwards must be
@@ -69,11 +70,15 @@ def _demo(out: Path, *extra: str) -> subprocess.Popen[str]:
 
 
 def _cells(root: Path) -> Cells:
-    store = FileChunkStore(root)
     out: Cells = {}
-    for key in sorted(store.keys()):
-        d = decode_cells(store.read(key, 0))
-        out[key] = {tuple(map(int, v)): int(x) for v, x in zip(d.voxels, d.logodds, strict=True)}
+    if not root.is_dir():
+        return out
+    with FileChunkStore(root, read_only=True) as store:
+        for key in sorted(store.keys()):
+            d = decode_cells(store.read(key, 0))
+            out[key] = {
+                tuple(map(int, v)): int(x) for v, x in zip(d.voxels, d.logodds, strict=True)
+            }
     return out
 
 
@@ -148,6 +153,84 @@ def double_sigint(trials: int, hang_s: float, baseline: int, seed: int, touched_
         print(f"clean vs clean (same scans), chunks differing: {noise}")
 
 
+REPLAY_SETTINGS = [
+    "--set", "occupancy.resolution=0.2", "--set", "rolling.coordinate_system.chunk_size=4.0",
+    "--set", "rolling.loading_policy.neighborhood.radius=1", "--set", "sensor_model.max_range=15",
+]  # fmt: skip
+
+
+def _replay(bag: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rolling_bonxai",
+            "replay",
+            str(bag),
+            "--out",
+            str(out),
+            "-q",
+            *REPLAY_SETTINGS,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "COLUMNS": "200", "NO_COLOR": "1"},
+    )
+
+
+def double_sigint_replay(bag: Path, trials: int, hang_s: float, seed: int) -> None:
+    """Ctrl-C twice during ``replay`` of a bag; compare with a clean replay of the same clouds.
+
+    Replay is deterministic, so a clean run of the first N clouds must give the same store as
+    an interrupted run that says it mapped N clouds.
+    """
+    rng = random.Random(seed)
+    hangs = bad_exit = corrupt = differ = 0
+    mapped: list[int] = []
+    with tempfile.TemporaryDirectory(prefix="bench-sigint-replay-") as tmp:
+        for trial in range(trials):
+            out = Path(tmp) / f"run{trial}"
+            proc = _replay(bag, out)
+            time.sleep(rng.uniform(1.0, 6.0))
+            proc.send_signal(signal.SIGINT)
+            time.sleep(rng.uniform(0.0, 0.5))
+            proc.send_signal(signal.SIGINT)
+            try:
+                stdout, _ = proc.communicate(timeout=hang_s)
+            except subprocess.TimeoutExpired:
+                hangs += 1
+                proc.kill()
+                proc.communicate()
+                continue
+            if proc.returncode not in (0, 130):
+                bad_exit += 1
+            if proc.returncode == 0:  # finished before the first Ctrl-C landed
+                n = -1
+            else:
+                n = int(stdout.rsplit("resume with --start ", 1)[1].split()[0])
+            report_corrupt = any(c.integrity != "ok" for c in inspect_chunks(out).chunks)
+            corrupt += report_corrupt
+            got = _cells(out)
+            if n >= 0:
+                clean = Path(tmp) / f"clean{trial}"
+                if n > 0:
+                    _replay(bag, clean, "--scans", str(n)).communicate(timeout=hang_s)
+                d = _differing_chunks(got, _cells(clean))
+                differ += d > 0
+                mapped.append(n)
+                print(f"trial {trial}: exit {proc.returncode}, {n} clouds, {d} chunks differ",
+                      flush=True)  # fmt: skip
+    print(f"machine: {json.dumps(machine_info())}")
+    print(f"{trials} double-Ctrl-C trials on replay of {bag} ({' '.join(REPLAY_SETTINGS)})")
+    print(
+        f"hangs: {hangs}; exit codes other than 130 (or 0 when done first): {bad_exit}; "
+        f"stores with corrupt chunks: {corrupt}"
+    )
+    print(f"stores differing from a clean replay of the same clouds: {differ}; mapped: {mapped}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -161,9 +244,16 @@ def main() -> None:
     s.add_argument(
         "--touched-max", type=int, default=200, help="first Ctrl-C after 20..N touched chunks"
     )
+    r = sub.add_parser("double-sigint-replay")
+    r.add_argument("bag", type=Path, help="e.g. the bag of benchmarks/make_hku_bag.py")
+    r.add_argument("--trials", type=int, default=50)
+    r.add_argument("--hang-s", type=float, default=180.0)
+    r.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
     if args.command == "kill9":
         kill9(args.trials)
+    elif args.command == "double-sigint-replay":
+        double_sigint_replay(args.bag, args.trials, args.hang_s, args.seed)
     else:
         double_sigint(args.trials, args.hang_s, args.baseline, args.seed, args.touched_max)
 

@@ -39,7 +39,7 @@ def demo(args: list[str]) -> None:
 
 def test(args: list[str]) -> None:
     """Install the package with its dev tools and run format, lint, type and test checks."""
-    _ensure_venv("-e", ".[plot,bag]", "--group", "dev")
+    _ensure_venv("-e", ".[plot,bag,viz,ros]", "--group", "dev")
     _run(BIN / "ruff", "format", "--check", "src", "tests", "benchmarks", "tasks.py")
     _run(BIN / "ruff", "check", "src", "tests", "benchmarks", "tasks.py")
     _run(BIN / "mypy")

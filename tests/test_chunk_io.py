@@ -20,6 +20,7 @@ from rolling_bonxai.chunk_io import (
     UnsavedChunksError,
 )
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
+from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
@@ -62,6 +63,13 @@ def assert_same(got: ChunkCells | None, want: ChunkCells) -> None:
 def file_cells(store: FileChunkStore, key: Key) -> ChunkCells:
     decoded = decode_cells(store.read(key, 0))
     return ChunkCells(decoded.voxels, decoded.logodds)
+
+
+def _file_store(io: ChunkIO) -> FileChunkStore:
+    """The folder store of ``io`` (these tests only use folder stores)."""
+    store = io._store
+    assert isinstance(store, FileChunkStore)
+    return store
 
 
 def load(io: ChunkIO, key: Key, priority: float = 1.0) -> LoadResult:
@@ -188,7 +196,7 @@ def test_missing_file_is_empty_result(make_io: Callable[..., ChunkIO]) -> None:
 
 def test_priority_order_folding_and_cancel(make_io: Callable[..., ChunkIO]) -> None:
     io = make_io(num_load_threads=1)
-    store = io._store
+    store = _file_store(io)
     rng = np.random.default_rng(2)
     gate: Key = (0, 0, 0)
     keys: list[Key] = [(i, 0, 1) for i in range(1, 13)]
@@ -231,7 +239,7 @@ def test_close_cancels_queued_loads(make_io: Callable[..., ChunkIO]) -> None:
         return time.time_ns()
 
     io = make_io(num_load_threads=1, clock_ns=clock)
-    store = io._store
+    store = _file_store(io)
     gate: Key = (0, 0, 0)
     store.write(gate, encode_cells(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), RES), 1)
     with store._locked(gate):
@@ -280,7 +288,7 @@ def test_save_in_flight_is_served_from_memory(make_io: Callable[..., ChunkIO]) -
     assert "disk" in sources
     assert io.flush(timeout_s=WAIT_S)
     assert_same(load(io, key).cells, last)
-    assert_same(file_cells(io._store, key), last)
+    assert_same(file_cells(_file_store(io), key), last)
     s = io.stats()
     assert s.saves_requested == s.saves_completed == 100
     assert s.loads_requested == 101 and s.loads_from_memory <= 100
@@ -291,7 +299,7 @@ def test_blocked_save_served_from_memory_and_newest_written(
 ) -> None:
     rng = np.random.default_rng(4)
     io = make_io(num_save_threads=3)
-    store = io._store
+    store = _file_store(io)
     key: Key = (2, -2, 0)
     old, mid, new = (random_cells(rng, key, 50) for _ in range(3))
     store.write(key, encode_cells(old.voxels, old.logodds, RES), 1)
@@ -325,7 +333,7 @@ def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO])
                 newest[key] = random_cells(rng, key, int(rng.integers(1, 200)))
                 io.submit_save(key, newest[key])
     assert io.flush(timeout_s=WAIT_S)
-    fresh = FileChunkStore(io._store.root, read_only=True)  # io still owns the store
+    fresh = FileChunkStore(_file_store(io).root, read_only=True)  # io still owns the store
     assert fresh.keys() == set(newest)
     for key, cells in newest.items():
         assert_same(file_cells(fresh, key), cells)
@@ -334,7 +342,7 @@ def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO])
 def test_set_aside_is_ordered_with_saves(make_io: Callable[..., ChunkIO]) -> None:
     rng = np.random.default_rng(6)
     io = make_io(num_save_threads=2)
-    store = io._store
+    store = _file_store(io)
     key: Key = (0, 1, 0)
     stale, fresh = random_cells(rng, key, 30), random_cells(rng, key, 40)
     with store._locked(key):
@@ -364,7 +372,7 @@ def test_set_aside_is_ordered_with_saves(make_io: Callable[..., ChunkIO]) -> Non
 def test_corrupt_file_is_quarantined(make_io: Callable[..., ChunkIO], damage: str) -> None:
     rng = np.random.default_rng(7)
     io = make_io()
-    store = io._store
+    store = _file_store(io)
     key: Key = (1, 1, -1)
     cells = random_cells(rng, key, 300)
     if damage == "garbage":  # valid checksum, undecodable content
@@ -392,7 +400,7 @@ def test_corrupt_file_is_quarantined(make_io: Callable[..., ChunkIO], damage: st
 
 def test_wrong_resolution_is_rejected(make_io: Callable[..., ChunkIO]) -> None:
     io = make_io()
-    store = io._store
+    store = _file_store(io)
     key: Key = (0, 0, 0)
     store.write(key, encode_cells(np.array([[1, 1, 1]], np.int32), np.array([5], np.int32), 0.2), 1)
     r = load(io, key)
@@ -408,7 +416,7 @@ def test_resolution_compared_at_six_decimals(make_io: Callable[..., ChunkIO]) ->
     cells = ChunkCells(np.array([[0, 1, 2]], np.int32), np.array([-3], np.int32))
     io.submit_save((0, 0, 0), cells)
     assert io.flush(timeout_s=WAIT_S)
-    assert b"(0.123457)\n" in io._store.chunk_path((0, 0, 0)).read_bytes()
+    assert b"(0.123457)\n" in _file_store(io).chunk_path((0, 0, 0)).read_bytes()
     r = load(io, (0, 0, 0))
     assert r.error is None and r.source == "disk"
     assert_same(r.cells, cells)
@@ -424,7 +432,7 @@ def test_foreign_cells_dropped_and_counted(
     foreign_v = np.array([[16, 0, 0], [-17, 0, 0], [0, 0, 40], [5, 16, -16]], np.int32)
     vox = np.concatenate([inside.voxels, foreign_v])
     lo = np.concatenate([inside.logodds, np.full(4, 777, np.int32)])
-    io._store.write(key, encode_cells(vox, lo, RES), 1)
+    _file_store(io).write(key, encode_cells(vox, lo, RES), 1)
     with caplog.at_level(logging.WARNING, logger="rolling_bonxai.chunk_io"):
         r = load(io, key)
     assert r.error is None and r.foreign_cells == 4
@@ -434,7 +442,7 @@ def test_foreign_cells_dropped_and_counted(
 
 def test_read_error_does_not_move_the_file(make_io: Callable[..., ChunkIO]) -> None:
     io = make_io()
-    store = io._store
+    store = _file_store(io)
     key: Key = (0, 0, 0)
     store.write(key, encode_cells(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), RES), 1)
     path = store.chunk_path(key)
@@ -469,14 +477,14 @@ def test_worker_exceptions_come_back_through_poll(make_io: Callable[..., ChunkIO
     assert loads == [] and len(failures) == 1
     assert failures[0].key == key and isinstance(failures[0].error, RuntimeError)
     assert io.unsaved_keys() == {key} and io.pending_saves() == frozenset()
-    assert io.on_disk(key) and not io._store.contains(key)
+    assert io.on_disk(key) and not _file_store(io).contains(key)
     r = load(io, key)
     assert r.source == "memory" and r.cells is cells
     broken.clear()
     assert io.retry_failed_saves() == 1
     assert io.flush(timeout_s=WAIT_S)
     assert io.unsaved_keys() == frozenset() and io.snapshot(key) is None
-    assert_same(file_cells(io._store, key), cells)
+    assert_same(file_cells(_file_store(io), key), cells)
     # a snapshot the encoder rejects (duplicate voxels) fails in the worker, loudly
     dup = ChunkCells(np.array([[1, 1, 1], [1, 1, 1]], np.int32), np.array([1, 2], np.int32))
     io.submit_save(key, dup)
@@ -516,7 +524,7 @@ def _fill_disk(io: ChunkIO, rng: np.random.Generator) -> tuple[Key, ChunkCells, 
     assert isinstance(failures[0], SaveFailure) and isinstance(failures[0].error, StorageError)
     assert "disk full" in str(failures[0].error)
     assert io.unsaved_keys() == {big_key} and io.pending_saves() == frozenset()
-    assert io.on_disk(big_key) and not io._store.contains(big_key)
+    assert io.on_disk(big_key) and not _file_store(io).contains(big_key)
     r = load(io, big_key)
     assert r.source == "memory" and r.cells is big
     s = io.stats()
@@ -566,7 +574,7 @@ def test_close_drains_queued_saves(make_io: Callable[..., ChunkIO]) -> None:
     io.close()
     assert set(threading.enumerate()) <= before and io_threads() == []
     assert io.stats().saves_completed == 50
-    fresh = FileChunkStore(io._store.root)
+    fresh = FileChunkStore(_file_store(io).root)
     assert fresh.keys() == set(saved)
     for key, cells in saved.items():
         assert_same(file_cells(fresh, key), cells)
@@ -591,7 +599,7 @@ def test_context_manager_and_use_after_close(tmp_path: Path) -> None:
 
 def test_close_timeout_reports_saves_still_running(make_io: Callable[..., ChunkIO]) -> None:
     io = make_io()
-    store = io._store
+    store = _file_store(io)
     key: Key = (0, 0, 3)
     cells = ChunkCells(np.array([[0, 0, 100]], np.int32), np.array([4], np.int32))
     with store._locked(key):  # the save cannot finish before the timeout
@@ -620,7 +628,7 @@ class _RecordingStore(FileChunkStore):
         self.written: dict[Key, list[int]] = {}
         self.threads: dict[Key, set[str]] = {}
 
-    def write(self, key: Key, data: bytes, now_ns: int) -> object:  # type: ignore[override]
+    def write(self, key: Key, data: bytes, now_ns: int) -> ChunkTimestamp:
         stamp = int(decode_cells(data).logodds[0])  # the snapshot's number (see below)
         with self.guard:
             self.inside[key] = self.inside.get(key, 0) + 1

@@ -58,6 +58,7 @@ README_DEFAULTS: dict[str, object] = {
     "rolling.loading_policy.temporal.age_weightage": 0.3,
     "rolling.loading_policy.temporal.max_age_s": 300,
     "rolling.storage.full_save_folder_path": "",
+    "rolling.storage.url": "",
     "rolling.asyncio.enable_io": False,
     "rolling.asyncio.num_load_threads": 3,
     "rolling.asyncio.num_save_threads": 1,
@@ -164,6 +165,10 @@ def test_defaults_equal_readme_table() -> None:
     assert params.rolling.loading_policy.canonical_name == "neighbourhood"
 
 
+PORT_ONLY_KEYS = frozenset({"rolling.storage.url"})
+"""Parameters this port added (the original's README does not list them)."""
+
+
 def test_defaults_match_the_readme_file_when_present() -> None:
     if not ORIGINAL_README.is_file():
         pytest.skip(f"{ORIGINAL_README} is not present on this machine")
@@ -186,8 +191,10 @@ def test_defaults_match_the_readme_file_when_present() -> None:
         else:
             value = raw == "true"
         found[name] = value
-    assert set(found) == set(PARAMETER_KEYS)
-    _assert_same_types(RollingParams().flat_items(), {k: found[k] for k in PARAMETER_KEYS})
+    original = [k for k in PARAMETER_KEYS if k not in PORT_ONLY_KEYS]
+    assert set(found) == set(original)
+    flat = {k: v for k, v in RollingParams().flat_items().items() if k not in PORT_ONLY_KEYS}
+    _assert_same_types(flat, {k: found[k] for k in original})
 
 
 def test_sections_are_frozen_and_slotted() -> None:

@@ -127,7 +127,7 @@ def _saved_home(rm: RollingOccupancyMap) -> tuple[dict[Key, bytes], dict[Key, Ce
     for seed in range(3):
         _map_ring(rm, HOME_X, seed)
     assert rm.flush(timeout_s=WAIT_S)
-    assert rm.store is not None
+    assert isinstance(rm.store, FileChunkStore)
     on_disk = _files(rm.store)
     assert on_disk
     _map_ring(rm, HOME_X, seed=50)

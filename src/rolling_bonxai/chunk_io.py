@@ -64,7 +64,7 @@ from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_ke
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
-from rolling_bonxai.storage.filesystem import FileChunkStore
+from rolling_bonxai.storage.base import ChunkStore
 from rolling_bonxai.types import ChunkKey
 
 __all__ = [
@@ -287,7 +287,7 @@ class ChunkIO:
 
     def __init__(
         self,
-        store: FileChunkStore,
+        store: ChunkStore,
         coordinate_system: ChunkCoordinateSystem,
         num_load_threads: int = 3,
         num_save_threads: int = 1,
@@ -352,7 +352,7 @@ class ChunkIO:
         self.close()
 
     def __repr__(self) -> str:
-        return f"ChunkIO(root={str(self._store.root)!r}, closed={self._closed})"
+        return f"ChunkIO(root={self._store.location!r}, closed={self._closed})"
 
     # ------------------------------------------------------------------ queries
 
@@ -563,7 +563,7 @@ class ChunkIO:
         except (StorageError, OSError) as err:
             log.warning("cannot read chunk %s (file left in place): %s", key, err)
             return LoadResult(key, None, "disk", err)
-        source = str(store.chunk_path(key))
+        source = store.describe_key(key)
         try:
             decoded = decode_cells(data, source=source)
         except ChunkFormatError as err:
@@ -594,13 +594,14 @@ class ChunkIO:
 
     def _quarantine_bad(self, key: ChunkKey, err: ChunkFormatError, reason: str) -> LoadResult:
         try:
-            moved: Path | None = self._store.quarantine(key, reason, self._clock_ns())
+            where: Path | str | None = self._store.quarantine(key, reason, self._clock_ns())
         except (KeyError, StorageError, OSError) as qerr:
             log.error("bad chunk %s (%s) could not be moved aside: %s", key, err, qerr)
             err.add_note(f"moving the file aside failed: {qerr}")
-            moved = None
+            where = None
         else:
-            log.warning("bad chunk %s moved to %s: %s", key, moved, err)
+            log.warning("bad chunk %s moved to %s: %s", key, where, err)
+        moved = where if isinstance(where, Path) else None  # a database row has no path
         return LoadResult(key, None, "disk", err, moved)
 
     # ------------------------------------------------------------------ saves
@@ -906,7 +907,7 @@ class ChunkIO:
         if more > 0:
             parts.append(f"... and {more} more")
         message = (
-            f"{len(unsaved)} chunk(s) could not be saved to {self._store.root} and exist only "
+            f"{len(unsaved)} chunk(s) could not be saved to {self._store.location} and exist only "
             "in memory: " + "; ".join(parts)
         )
         log.error("%s", message)

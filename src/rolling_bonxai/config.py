@@ -13,7 +13,7 @@ The tree mirrors the parameters declared by the original C++ node (SPEC C10.1)::
           loading_policy:     name, neighborhood.radius,
                               planar.{radius, z_min, z_max, use_relative},
                               temporal.{radius, age_weightage, max_age_s}
-          storage:            full_save_folder_path
+          storage:            full_save_folder_path, url (this port: a database store)
           asyncio:            enable_io, num_load_threads, num_save_threads
         server:        cleanup_interval_sec
         stats:         enable_stats, quick_stats, publish_occupied_voxels, publish_rate
@@ -608,15 +608,44 @@ class StorageParams(_Section):
     """``rolling.storage.*``.
 
     Attributes:
-        full_save_folder_path: Folder holding the chunk folders; required when I/O is on.
+        full_save_folder_path: Folder holding the chunk folders; required when I/O is on
+            and ``url`` is empty.
+        url: Where chunks go instead of the folder: ``postgresql://user@host:port/db?map=name``
+            (a database several robots share, extra ``pg``) or ``file:///path``; empty = the
+            folder ``full_save_folder_path``. Never put a password here: libpq reads it from
+            ``PGPASSWORD``, ``~/.pgpass`` / ``PGPASSFILE`` or a service file.
     """
 
     _PREFIX: ClassVar[str] = "rolling.storage"
 
     full_save_folder_path: str = ""
+    url: str = ""
 
     def __post_init__(self) -> None:
         self._check_types()
+        url = self.url.strip()
+        if not url:
+            return
+        scheme, sep, _ = url.partition("://")
+        if not sep or scheme.lower() not in ("postgresql", "postgres", "file"):
+            raise ConfigError(
+                f"{self._key('url')} = {short_repr(self.url)} is not a store URL: use "
+                "postgresql://user@host:port/db?map=name, file:///path, or leave it empty to "
+                f"use {self._key('full_save_folder_path')}"
+            )
+        if scheme.lower() != "file":
+            from urllib.parse import urlsplit
+
+            if urlsplit(url).password is not None:
+                raise ConfigError(
+                    f"{self._key('url')} holds a password: remove it and put it in "
+                    "PGPASSWORD, ~/.pgpass (PGPASSFILE) or a pg_service.conf entry instead"
+                )
+
+    @property
+    def target(self) -> str:
+        """The store to open: ``url`` if set, else ``full_save_folder_path``."""
+        return self.url.strip() or self.full_save_folder_path
 
 
 @dataclass(frozen=True, slots=True)
@@ -675,11 +704,12 @@ class RollingSectionParams(_Section):
 
     def __post_init__(self) -> None:
         self._check_types()
-        if self.asyncio.enable_io and not self.storage.full_save_folder_path.strip():
+        if self.asyncio.enable_io and not self.storage.target.strip():
             raise ConfigError(
                 f"{AsyncIOParams._PREFIX}.enable_io is true but "
                 f"{StorageParams._PREFIX}.full_save_folder_path is empty: set "
-                f"rolling.storage.full_save_folder_path to the folder where chunks are saved "
+                f"rolling.storage.full_save_folder_path to the folder where chunks are saved, or "
+                f"rolling.storage.url to a database "
                 f"(or set rolling.asyncio.enable_io to false for an in-memory sliding map)"
             )
 

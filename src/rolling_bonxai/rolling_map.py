@@ -65,7 +65,7 @@ from rolling_bonxai.errors import ChunkFormatError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
 from rolling_bonxai.grid.scan import as_points, scan_endpoints
-from rolling_bonxai.storage.filesystem import FileChunkStore
+from rolling_bonxai.storage.base import ChunkStore, open_store
 from rolling_bonxai.types import ChunkKey
 
 __all__ = ["RollingOccupancyMap", "RollingStats", "UpdateStats"]
@@ -169,7 +169,7 @@ def _check_origin(origin: ArrayLike) -> NDArray[np.float64]:
 class _StoreMetadata(Mapping[ChunkKey, ChunkTimestamp]):
     """Read-only view of the store's ``.timestamp`` index for the loading policies."""
 
-    def __init__(self, store: FileChunkStore | None) -> None:
+    def __init__(self, store: ChunkStore | None) -> None:
         self._store = store
 
     def __getitem__(self, key: ChunkKey) -> ChunkTimestamp:
@@ -254,13 +254,15 @@ class RollingOccupancyMap:
             p.rolling.transition_manager.hysteresis_ratio, self._coords
         )
         self._policy = make_loading_policy(p)
-        self._store: FileChunkStore | None = None
+        self._store: ChunkStore | None = None
         self._io: ChunkIO | None = None
         if p.rolling.asyncio.enable_io:
-            self._store = FileChunkStore(
-                p.rolling.storage.full_save_folder_path,
+            options = self._map.options
+            self._store = open_store(
+                p.rolling.storage.target,
                 resolution=p.occupancy.resolution,
                 chunk_size=p.rolling.coordinate_system.chunk_size,
+                clamp=(options.clamp_min_logodds, options.clamp_max_logodds),
             )
             self._io = ChunkIO(
                 self._store,
@@ -287,7 +289,7 @@ class RollingOccupancyMap:
             self._coords.chunk_size,
             self._coords.voxels_per_chunk,
             self._policy.describe(),
-            self._store.root if self._store is not None else "off (sliding window)",
+            self._store.location if self._store is not None else "off (sliding window)",
         )
 
     # ------------------------------------------------------------------ locking
@@ -355,7 +357,7 @@ class RollingOccupancyMap:
         return self._counters.dropped_points
 
     @property
-    def store(self) -> FileChunkStore | None:
+    def store(self) -> ChunkStore | None:
         """The chunk store, or None when I/O is disabled."""
         return self._store
 

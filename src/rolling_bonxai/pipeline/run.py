@@ -245,7 +245,7 @@ class Recorder:
             corrupt_chunks=stats.corrupt_chunks,
             failed_saves=stats.failed_saves,
             interrupted=interrupted,
-            store=str(store.root) if store is not None else "",
+            store=store.location if store is not None else "",
             touched_chunks=sorted(self.touched),
         )
         if io is not None:

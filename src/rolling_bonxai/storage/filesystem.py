@@ -392,6 +392,15 @@ class FileChunkStore:
         """The base folder."""
         return self._root
 
+    @property
+    def location(self) -> str:
+        """The base folder, as text (the :class:`~rolling_bonxai.storage.base.ChunkStore` API)."""
+        return str(self._root)
+
+    def describe_key(self, key: Key) -> str:
+        """The chunk's file path, for messages."""
+        return str(self.chunk_path(key))
+
     @staticmethod
     def key_name(key: Key) -> str:
         """``"<x>_<y>_<z>"`` in plain decimal, e.g. ``"-3_7_-2"``."""

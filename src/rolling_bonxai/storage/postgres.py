@@ -116,6 +116,12 @@ def parse_store_url(url: str) -> tuple[str, str, str]:
     return conninfo, name, safe
 
 
+def _key_hash(key: Key) -> int:
+    """A stable int32 of a chunk key (for the per-key advisory lock; collisions only wait)."""
+    h = zlib.crc32(f"{key[0]},{key[1]},{key[2]}".encode("ascii"))
+    return h - (1 << 32) if h >= (1 << 31) else h
+
+
 def _writer_name() -> str:
     try:
         version = metadata.version("rolling-bonxai")
@@ -565,6 +571,10 @@ class PostgresChunkStore:
             base = self._base.get(k)
         base_version = base[0] if base is not None else 0
         with self._conn("write a chunk") as conn, conn.transaction():
+            # Serializes writers of this key, including two first inserts (no row to lock).
+            conn.execute(
+                "SELECT pg_advisory_xact_lock(hashtext(%s), %s)", (self._name, _key_hash(k))
+            )
             row = conn.execute(
                 sql.SQL(
                     "SELECT version, data, creation_ns, accessed_ns, access_count FROM {} "

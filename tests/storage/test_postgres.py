@@ -25,7 +25,7 @@ Key = tuple[int, int, int]
 
 def cells_bytes(values: dict[tuple[int, int, int], int]) -> bytes:
     vox = np.array(sorted(values), dtype=np.int32).reshape(-1, 3)
-    lo = np.array([values[tuple(v)] for v in sorted(values)], dtype=np.int32)
+    lo = np.array([values[v] for v in sorted(values)], dtype=np.int32)
     return encode_cells(vox, lo, RES)
 
 

@@ -83,6 +83,8 @@ _INT32_MIN = -(2**31)
 _INT32_MAX = 2**31 - 1
 _MAX_LISTED_KEYS = 20
 CLOSE_STALL_TIMEOUT_S = 30.0
+MAX_RETRY_PAUSE_S = 30.0
+""":meth:`ChunkIO.poll`'s automatic retries of failed saves wait at most this long."""
 """:meth:`ChunkIO.close` gives up when no I/O job finished for this long (a hung disk)."""
 
 
@@ -211,6 +213,8 @@ class SaveFailure:
 class IOStats:
     """A snapshot of :class:`ChunkIO` counters (see the module docstring for their meaning).
 
+    ``unsaved_saves`` counts keys whose last write failed (held in memory, waiting for a
+    retry: the queue a database outage fills); ``retry_rounds`` counts automatic retries.
     ``load_seconds`` and ``save_seconds`` sum worker wall time (decode + read, encode +
     write), so ``bytes_read / load_seconds`` is a per-worker throughput in B/s.
     """
@@ -230,6 +234,8 @@ class IOStats:
     load_seconds: float
     save_seconds: float
     quarantined: int
+    unsaved_saves: int = 0
+    retry_rounds: int = 0
 
 
 class UnsavedChunksError(StorageError):
@@ -280,6 +286,11 @@ class ChunkIO:
         num_save_threads: Save workers, >= 1 (``rolling.asyncio.num_save_threads``).
         clock_ns: Wall clock in ns since the Unix epoch, called by the workers for the
             ``.timestamp`` fields and quarantine names.
+        retry_after_s: If set, :meth:`poll` re-queues failed saves by itself: first this many
+            seconds after a failure, then with the pause doubling up to
+            :data:`MAX_RETRY_PAUSE_S` while they keep failing (a database that went away);
+            the pause resets once nothing is left unsaved. ``None``: only
+            :meth:`retry_failed_saves` retries.
 
     Raises:
         ValueError: If a thread count is below 1.
@@ -292,7 +303,17 @@ class ChunkIO:
         num_load_threads: int = 3,
         num_save_threads: int = 1,
         clock_ns: Callable[[], int] = time.time_ns,
+        retry_after_s: float | None = None,
     ) -> None:
+        if retry_after_s is not None and not (0.0 < float(retry_after_s) <= MAX_RETRY_PAUSE_S):
+            raise ValueError(
+                f"retry_after_s must be in (0, {MAX_RETRY_PAUSE_S:g}] s or None, got "
+                f"{retry_after_s!r}"
+            )
+        self._retry_first_s = None if retry_after_s is None else float(retry_after_s)
+        self._retry_pause_s = self._retry_first_s or 0.0
+        self._retry_due: float | None = None
+        self._retry_rounds = 0
         for name, value in (
             ("num_load_threads", num_load_threads),
             ("num_save_threads", num_save_threads),
@@ -418,6 +439,8 @@ class ChunkIO:
                 load_seconds=self._load_seconds,
                 save_seconds=self._save_seconds,
                 quarantined=self._store.quarantined_count,
+                unsaved_saves=sum(1 for s in self._keys.values() if s.ops and s.error is not None),
+                retry_rounds=self._retry_rounds,
             )
 
     # ------------------------------------------------------------------ loads
@@ -802,7 +825,25 @@ class ChunkIO:
             raise RuntimeError(
                 f"{len(internal)} ChunkIO worker job(s) crashed; results may be missing"
             ) from internal[0]
+        if self._retry_first_s is not None:
+            self._auto_retry()
         return loads, failures
+
+    def _auto_retry(self) -> None:
+        """Re-queue failed saves when their pause is over (no I/O here: jobs are submitted)."""
+        with self._lock:
+            unsaved = any(s.ops and s.error is not None for s in self._keys.values())
+        now = time.monotonic()
+        if not unsaved:
+            self._retry_due = None
+            self._retry_pause_s = self._retry_first_s or 0.0
+        elif self._retry_due is None:
+            self._retry_due = now + self._retry_pause_s
+        elif now >= self._retry_due:
+            self._retry_rounds += 1
+            self.retry_failed_saves()
+            self._retry_pause_s = min(2.0 * self._retry_pause_s, MAX_RETRY_PAUSE_S)
+            self._retry_due = now + self._retry_pause_s
 
     def flush(self, timeout_s: float | None = None) -> bool:
         """Wait until every queued save and set-aside has been attempted (not loads).

@@ -65,7 +65,7 @@ from rolling_bonxai.errors import ChunkFormatError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
 from rolling_bonxai.grid.scan import as_points, scan_endpoints
-from rolling_bonxai.storage.base import ChunkStore, open_store
+from rolling_bonxai.storage.base import ChunkStore, is_database_url, open_store
 from rolling_bonxai.types import ChunkKey
 
 __all__ = ["RollingOccupancyMap", "RollingStats", "UpdateStats"]
@@ -75,6 +75,8 @@ log = logging.getLogger(__name__)
 _REFERENCE_PRIORITY = 2.0  # the robot's own chunk loads before everything else
 _MAX_SEARCH_RADIUS = 16
 _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
+_REFRESH_PRIORITY = -1e9  # behind every load the window asks for
+_DB_RETRY_S = 0.5  # first pause before a failed save to a database is retried (doubles)
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 MAX_RESIDENT_CHUNKS = 4096
@@ -137,6 +139,7 @@ class RollingStats:
     current_chunk: ChunkKey
     occupancy: OccupancyStats
     io: IOStats | None
+    folded_chunks: int = 0  # resident chunks refreshed with another robot's save
 
 
 @dataclass(slots=True)
@@ -147,6 +150,7 @@ class _Counters:
     chunks_saved: int = 0
     chunks_loaded: int = 0
     nonfinite_points: int = 0
+    folded_chunks: int = 0
 
 
 _COUNTER_FIELDS = tuple(_Counters.__dataclass_fields__)
@@ -270,6 +274,8 @@ class RollingOccupancyMap:
                 num_load_threads=p.rolling.asyncio.num_load_threads,
                 num_save_threads=p.rolling.asyncio.num_save_threads,
                 clock_ns=clock_ns,
+                # A database comes back by itself: retry failed saves with a growing pause.
+                retry_after_s=_DB_RETRY_S if is_database_url(p.rolling.storage.target) else None,
             )
         self._metadata = _StoreMetadata(self._store)
         self._active: dict[ChunkKey, bool] = {}  # chunk in memory -> dirty
@@ -279,6 +285,7 @@ class RollingOccupancyMap:
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
         self._ready: list[LoadResult] = []  # finished loads not merged yet
         self._retry_at: dict[ChunkKey, float] = {}  # failed reads: monotonic time to ask again
+        self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
         self._counters = _Counters()
         self._closed = False
@@ -406,6 +413,7 @@ class RollingOccupancyMap:
             with self._writing():
                 loaded = self._merge_finished_loads(math.inf if self._deterministic else None)
                 self._retry_failed_loads()
+                self._request_refreshes()
             moved = self._transitions.update(sensor)
             with self._writing():
                 created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
@@ -624,11 +632,52 @@ class RollingOccupancyMap:
         merged = 0
         while self._ready and (merged == 0 or time.perf_counter() < deadline):
             result = self._ready[0]  # forgotten only once merged: an exception retries it
+            refresh = result.key in self._refreshing
             if result.key in self._wanted and result.key not in self._active:
                 merged += self._promote(result)
+            elif refresh:
+                self._fold_in(result)
+            self._refreshing.discard(result.key)
             self._ready.pop(0)
             self._pending.discard(result.key)
         return merged
+
+    def _request_refreshes(self) -> None:
+        """Reload clean resident chunks another robot saved since (a shared database).
+
+        Only queues loads (the store's poller learnt of the saves; asking it costs no I/O),
+        so the mapping thread never waits for the network. Dirty chunks are left
+        alone: their next save merges with the other robot's version.
+        """
+        if self._io is None or self._store is None:
+            return
+        changed = self._store.changed_elsewhere()
+        if not changed:
+            return
+        busy = self._io.pending_saves() | self._io.unsaved_keys()
+        for key in changed:
+            if (
+                self._active.get(key) is False  # resident and clean
+                and key not in self._pending
+                and key not in self._refreshing
+                and key not in busy
+            ):
+                self._io.request_load(key, _REFRESH_PRIORITY)
+                self._refreshing.add(key)
+
+    def _fold_in(self, result: LoadResult) -> None:
+        """Take a reloaded chunk's cells if the chunk is still resident and clean.
+
+        The stored chunk holds every cell this robot saved (a merge keeps the union), so
+        writing its cells over the clean chunk loses nothing of ours.
+        """
+        if result.error is not None or result.cells is None:
+            return
+        if self._active.get(result.key) is not False:  # gone or written to meanwhile
+            return
+        if result.cells.voxels.shape[0]:
+            self._map.set_cells(result.cells.voxels, result.cells.logodds)
+        self._counters.folded_chunks += 1
 
     def _retry_failed_loads(self) -> None:
         """Request again the wanted chunks whose read failed, once their pause is over."""
@@ -769,6 +818,7 @@ class RollingOccupancyMap:
             current_chunk=current,
             occupancy=occupancy,
             io=io,
+            folded_chunks=counters.folded_chunks,
         )
 
     def wait_for_loads(self, timeout_s: float | None = None) -> bool:

@@ -98,7 +98,7 @@ def test_conflicting_saves_of_one_chunk_keep_both_robots_evidence(pg_url: str) -
         }
         # a learns of b's save by polling; its next save merges on top of the merge
         a.refresh()
-        assert a.outdated_keys() == {key}
+        assert a.changed_elsewhere() == {key}
         mine_a2 = dict(mine_a)
         mine_a2[(1, 1, 1)] = 1600
         a.write(key, cells_bytes(mine_a2), 6)
@@ -247,3 +247,32 @@ def test_server_restart_mid_run_saves_wait_and_drain(pg_url: str, pg_server: PgS
         again.insert_point_cloud(np.zeros((0, 3)), origin)
         got = {tuple(int(c) for c in v) for v in again.occupied_voxels()}
     assert got == want
+
+
+def _cells_dict(rm: RollingOccupancyMap) -> dict[tuple[int, int, int], int]:
+    vox, lo = rm.cells()
+    return {(int(a), int(b), int(c)): int(v) for (a, b, c), v in zip(vox, lo, strict=True)}
+
+
+def test_a_robot_folds_in_another_robots_save_of_a_chunk_it_holds(pg_url: str) -> None:
+    """B holds a clean chunk; A saves more evidence into it; B's copy follows at a safe point."""
+    origin = np.zeros(3)
+    with RollingOccupancyMap(_pg_params(pg_url)) as a:  # type: ignore[arg-type]
+        a.insert_point_cloud(ring_scan(origin, 0.7, seed=0), origin)
+        assert a.flush(timeout_s=60)
+        with RollingOccupancyMap(_pg_params(pg_url)) as b:  # type: ignore[arg-type]
+            b.insert_point_cloud(np.zeros((0, 3)), origin)
+            assert b.wait_for_loads(timeout_s=60)
+            assert _cells_dict(b) == _cells_dict(a)  # B loaded A's chunks
+            a.insert_point_cloud(ring_scan(origin, 0.7, seed=1), origin)
+            assert a.flush(timeout_s=60)
+            assert _cells_dict(b) != _cells_dict(a)
+            store_b = b.store
+            assert isinstance(store_b, PostgresChunkStore)
+            store_b.refresh()  # what the poller does every second
+            assert store_b.changed_elsewhere()
+            b.insert_point_cloud(np.zeros((0, 3)), origin)  # safe point: queues reloads
+            assert b.wait_for_loads(timeout_s=60)
+            assert b.stats().folded_chunks > 0
+            assert _cells_dict(b) == _cells_dict(a)
+            assert not store_b.changed_elsewhere()

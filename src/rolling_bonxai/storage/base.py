@@ -106,6 +106,14 @@ class ChunkStore(Protocol):
         """
         ...
 
+    def changed_elsewhere(self) -> frozenset[Key]:
+        """Keys this process loaded or saved whose stored chunk holds evidence it lacks.
+
+        Another writer (robot) saved them since, or a save of ours merged with another
+        writer's version. Cheap (no I/O); empty for a store with a single owner.
+        """
+        ...
+
     def close(self) -> None:
         """Release the store (idempotent); writes are refused afterwards."""
         ...

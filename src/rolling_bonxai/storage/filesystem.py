@@ -397,6 +397,10 @@ class FileChunkStore:
         """The base folder, as text (the :class:`~rolling_bonxai.storage.base.ChunkStore` API)."""
         return str(self._root)
 
+    def changed_elsewhere(self) -> frozenset[Key]:
+        """Always empty: a folder has one owner (the store lock), nobody else writes it."""
+        return frozenset()
+
     def describe_key(self, key: Key) -> str:
         """The chunk's file path, for messages."""
         return str(self.chunk_path(key))

@@ -26,7 +26,7 @@ COMMIT``): the row is locked (``SELECT ... FOR UPDATE``), and
 Either way the robot's new base is what it just saved, at the new version. Robots learn of
 other robots' saves by version polling (a daemon thread, every ``poll_interval_s``): the key
 index (``keys``, ``contains``, ``timestamp``) follows the database, and
-:meth:`PostgresChunkStore.outdated_keys` names chunks this robot holds that another robot
+:meth:`PostgresChunkStore.changed_elsewhere` names chunks this robot holds that another robot
 saved since. The mapping thread never talks to the database: ChunkIO's workers and the
 poller do.
 
@@ -186,6 +186,7 @@ class PostgresChunkStore:
         self._conns: list[Any] = []
         self._index: dict[Key, tuple[int, ChunkTimestamp]] = {}  # key -> (version, stamp)
         self._base: dict[Key, tuple[int, bytes, bool]] = {}  # key -> (version, bytes, exact)
+        self._changed: set[Key] = set()  # see changed_elsewhere()
         self._seq_seen = 0
         self._bytes_written = 0
         self._bytes_read = 0
@@ -449,19 +450,20 @@ class PostgresChunkStore:
             entry = self._index.get(key)
         return None if entry is None else entry[0]
 
-    def outdated_keys(self) -> frozenset[Key]:
-        """Keys this robot loaded or saved that another robot has saved since."""
+    def changed_elsewhere(self) -> frozenset[Key]:
+        """Keys whose stored version holds evidence this robot lacks (no database access).
+
+        Another robot saved them since this robot's base (seen by the poller), or this
+        robot's last save of them merged with another robot's version.
+        """
         with self._lock:
-            return frozenset(
-                k
-                for k, (v, _, _) in self._base.items()
-                if k in self._index and self._index[k][0] > v
-            )
+            return frozenset(self._changed)
 
     def forget(self, key: Key) -> None:
         """Drop the remembered base of ``key`` (its next save merges against empty)."""
         with self._lock:
             self._base.pop(key, None)
+            self._changed.discard(key)
 
     # ------------------------------------------------------------------ polling
 
@@ -495,6 +497,9 @@ class PostgresChunkStore:
                 if writer != self._writer and (old is None or old[0] < version):
                     self._foreign_updates += 1 if self._seq_seen else 0
                 self._index[key] = (int(version), ChunkTimestamp(c_ns, m_ns, a_ns, count))
+                base = self._base.get(key)
+                if base is not None and base[0] < int(version):
+                    self._changed.add(key)
                 self._seq_seen = max(self._seq_seen, int(seq))
         return len(rows)
 
@@ -553,6 +558,7 @@ class PostgresChunkStore:
         with self._lock:
             self._bytes_read += len(data)
             self._base[k] = (version, data, True)
+            self._changed.discard(k)
             self._index[k] = (version, ChunkTimestamp(*(int(v) for v in row[3:7])))
         return data
 
@@ -626,6 +632,10 @@ class PostgresChunkStore:
             self._merges += merged
             # What this robot holds is ``mine``; the stored row is the merge when it differs.
             self._base[k] = (new_version, mine, not merged)
+            if merged:
+                self._changed.add(k)
+            else:
+                self._changed.discard(k)
             self._index[k] = (new_version, stamp)
         if merged:
             log.info(
@@ -678,6 +688,7 @@ class PostgresChunkStore:
         with self._lock:
             self._index.pop(k, None)
             self._base.pop(k, None)
+            self._changed.discard(k)
         if row is None:
             raise KeyError(key)
         with self._lock:

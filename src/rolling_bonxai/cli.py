@@ -112,6 +112,28 @@ def _mapped_errors() -> Iterator[None]:
         raise _fail(f"cannot access{where}: {err.strerror or err}", EXIT_FAILED) from None
 
 
+@contextmanager
+def _store_as_folder(store: str) -> Iterator[Path]:
+    """The folder of a folder store; a database map is copied into a temporary folder first."""
+    from rolling_bonxai.storage.base import folder_of, is_database_url
+
+    if not is_database_url(store):
+        yield folder_of(store)
+        return
+    import tempfile
+
+    from rolling_bonxai.storage.copy import copy_store
+
+    with tempfile.TemporaryDirectory(prefix="rolling-bonxai-db-") as tmp:
+        folder = Path(tmp) / "chunks"
+        report = copy_store(store, folder)
+        _stderr().print(
+            f"read {report.chunks} chunks of {report.source} into a temporary folder",
+            highlight=False,
+        )
+        yield folder
+
+
 class _StopSignals:
     """SIGINT/SIGTERM handlers that only set flags, checked by the run between scans.
 
@@ -447,6 +469,17 @@ def replay(
             "rolling.asyncio.enable_io on."
         ),
     ] = None,
+    store: Annotated[
+        str | None,
+        typer.Option(
+            "--store",
+            metavar="URL",
+            help="Chunk store: a folder, file:///path or postgresql://user@host:port/db?map=name "
+            "(a map several robots share; needs rolling-bonxai[pg]); turns "
+            "rolling.asyncio.enable_io on. The password comes from PGPASSWORD, ~/.pgpass or a "
+            "service file.",
+        ),
+    ] = None,
     topic: Annotated[
         str | None,
         typer.Option(
@@ -498,9 +531,15 @@ def replay(
     err, console = _stderr(), _stdout()
     with _mapped_errors():
         overrides = _parse_set(set_values or [])
+        if out is not None and store is not None:
+            raise _fail("give --out FOLDER or --store URL, not both")
         if out is not None:
             overrides["rolling.storage.full_save_folder_path"] = str(out)
             overrides["rolling.asyncio.enable_io"] = True
+        if store is not None:
+            from rolling_bonxai.storage.base import store_overrides
+
+            overrides.update(store_overrides(store))
         if max_range is not None:
             overrides["sensor_model.max_range"] = max_range
         rolling_params = _load_params(params, overrides)
@@ -595,7 +634,13 @@ def _threshold_logodds(probability: float) -> int:
 
 @app.command()
 def inspect(
-    folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
+    store: Annotated[
+        str,
+        typer.Argument(
+            help="Chunk store folder (full_save_folder_path), or a postgresql://...?map= URL "
+            "(read into a temporary folder first)."
+        ),
+    ],
     as_json: Annotated[
         bool, typer.Option("--json", help="Print JSON (with per-chunk entries).")
     ] = False,
@@ -622,7 +667,7 @@ def inspect(
     from rolling_bonxai.folder_tools import inspect_chunks
 
     console = _stdout()
-    with _mapped_errors():
+    with _mapped_errors(), _store_as_folder(store) as folder:
         report = inspect_chunks(folder, _threshold_logodds(threshold))
         if png is not None:
             from rolling_bonxai.export import draw_store_map
@@ -635,7 +680,7 @@ def inspect(
     if as_json:
         sys.stdout.write(json.dumps(doc, indent=2) + "\n")
     else:
-        table = Table(title=f"chunk folder {folder}", show_header=False, title_justify="left")
+        table = Table(title=f"chunk store {store}", show_header=False, title_justify="left")
         table.add_column("figure", style="bold")
         table.add_column("value", justify="right")
         integrity = doc["integrity"]
@@ -689,7 +734,13 @@ class ExportFormat(StrEnum):
 
 @app.command()
 def export(
-    folder: Annotated[Path, typer.Argument(help="Chunk store folder (full_save_folder_path).")],
+    store: Annotated[
+        str,
+        typer.Argument(
+            help="Chunk store folder (full_save_folder_path), or a postgresql://...?map= URL "
+            "(read into a temporary folder first)."
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="File to write.")] = Path("map.ply"),
     fmt: Annotated[
         ExportFormat,
@@ -727,7 +778,7 @@ def export(
     from rolling_bonxai.export import export_store, export_upstream
 
     console = _stdout()
-    with _mapped_errors():
+    with _mapped_errors(), _store_as_folder(store) as folder:
         box = _parse_bbox(bbox) if bbox is not None else None
         if fmt is ExportFormat.bonxai:
             if free or probability or box is not None:
@@ -839,6 +890,51 @@ def import_bonxai(
         f"imported {report.cells:,} cells into {report.chunks_written} chunks in {destination}",
         highlight=False,
     )
+
+
+store_app = typer.Typer(help="Move maps between chunk stores (folders and databases).")
+app.add_typer(store_app, name="store")
+
+
+@store_app.command("copy")
+def store_copy(
+    source: Annotated[
+        str, typer.Argument(help="Folder, file:///path or postgresql://...?map= URL (read only).")
+    ],
+    destination: Annotated[
+        str, typer.Argument(help="Folder or postgresql://...?map= URL to write (empty, or new).")
+    ],
+    replace: Annotated[
+        bool,
+        typer.Option(
+            "--replace",
+            help="Allow a destination that holds chunks: the source's chunks replace those of "
+            "the same key (no merge).",
+        ),
+    ] = False,
+) -> None:
+    """Copy a map between a folder and a database (either way), then verify every chunk.
+
+    The chunk bytes are copied unchanged and read back from the destination to compare.
+    The destination gets the source's resolution and chunk size (a destination made with
+    another geometry is refused). Exits 1 if a source chunk could not be read.
+    """
+    from rolling_bonxai.storage.copy import copy_store
+
+    console = _stdout()
+    with _mapped_errors():
+        report = copy_store(source, destination, replace=replace)
+    console.print(
+        f"copied {report.chunks:,} chunks ({_mb(report.bytes)}) from {report.source} to "
+        f"{report.destination}; {report.verified:,} verified identical",
+        highlight=False,
+    )
+    if report.replaced:
+        console.print(f"replaced {len(report.replaced):,} chunks", highlight=False)
+    for key, reason in report.unreadable:
+        console.print(f"not copied: {key}: {reason}", highlight=False)
+    if report.unreadable:
+        raise _fail(f"{len(report.unreadable)} chunks could not be read", EXIT_FAILED)
 
 
 @app.command("dump-params")

@@ -19,7 +19,14 @@ from urllib.parse import unquote, urlsplit
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.storage.manifest import StoreManifest
 
-__all__ = ["POSTGRES_SCHEMES", "ChunkStore", "is_database_url", "open_store"]
+__all__ = [
+    "POSTGRES_SCHEMES",
+    "ChunkStore",
+    "folder_of",
+    "is_database_url",
+    "open_store",
+    "store_overrides",
+]
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +130,22 @@ def is_database_url(url_or_path: str) -> bool:
     """Whether ``url_or_path`` names a PostgreSQL store (``postgresql://`` or ``postgres://``)."""
     scheme, sep, _ = str(url_or_path).partition("://")
     return bool(sep) and scheme.lower() in POSTGRES_SCHEMES
+
+
+def store_overrides(url_or_path: str) -> dict[str, object]:
+    """Parameter overrides that make a map use this store (``--store``): I/O on.
+
+    A database URL sets ``rolling.storage.url``; a folder or ``file://`` URL sets
+    ``rolling.storage.full_save_folder_path`` (and clears the URL).
+    """
+    text = str(url_or_path)
+    out: dict[str, object] = {"rolling.asyncio.enable_io": True}
+    if is_database_url(text):
+        out["rolling.storage.url"] = text
+    else:
+        out["rolling.storage.full_save_folder_path"] = str(folder_of(text))
+        out["rolling.storage.url"] = ""
+    return out
 
 
 def folder_of(url_or_path: str | Path) -> Path:

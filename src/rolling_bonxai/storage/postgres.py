@@ -562,8 +562,16 @@ class PostgresChunkStore:
             self._index[k] = (version, ChunkTimestamp(*(int(v) for v in row[3:7])))
         return data
 
-    def write(self, key: Key, data: bytes, now_ns: int) -> ChunkTimestamp:
+    def write(
+        self, key: Key, data: bytes, now_ns: int, *, overwrite: bool = False
+    ) -> ChunkTimestamp:
         """Save a chunk in one transaction, merging if another robot saved it since our base.
+
+        Args:
+            key: Chunk coordinate (x, y, z).
+            data: The chunk's Bonxai bytes.
+            now_ns: Wall clock, ns since the Unix epoch (``modified_ns``).
+            overwrite: Store ``data`` as it is, never merging (``store copy --replace``).
 
         Raises:
             StorageError: If the database cannot be written (nothing changed), or the store
@@ -592,7 +600,7 @@ class PostgresChunkStore:
             exact = base is None or base[2]
             merged = False
             payload = mine
-            if row is not None and (current_version != base_version or not exact):
+            if not overwrite and row is not None and (current_version != base_version or not exact):
                 payload = self._merge(k, base[1] if base is not None else None, mine, bytes(row[1]))
                 merged = True
             seq = conn.execute("SELECT nextval(%s)", (self._seq_name,)).fetchone()[0]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rolling_bonxai.adapters.ros2.command import node_command, parse_overrides
 from rolling_bonxai.errors import RollingBonxaiError
+from rolling_bonxai.storage.base import store_overrides
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -17,10 +18,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", type=Path, help="ROS 2 parameters YAML file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--domain-id", type=int, default=None, help="default: ROS_DOMAIN_ID")
+    parser.add_argument(
+        "--store",
+        default=None,
+        metavar="URL",
+        help="chunk store: a folder or postgresql://user@host:port/db?map=name "
+        "(sets rolling.storage.url and turns rolling.asyncio.enable_io on)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        return node_command(args.params, parse_overrides(args.set), domain_id=args.domain_id)
+        overrides = parse_overrides(args.set)
+        if args.store is not None:
+            overrides.update(store_overrides(args.store))
+        return node_command(args.params, overrides, domain_id=args.domain_id)
     except (RollingBonxaiError, ValueError) as err:
         logging.getLogger("rolling_bonxai").error("%s", err)
         return 2

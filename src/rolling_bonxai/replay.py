@@ -140,7 +140,7 @@ def run_replay(
     try:
         for note in startup_warnings(config.params):
             notify(note)
-        store = config.params.rolling.storage.full_save_folder_path
+        store = config.params.rolling.storage.target
         where = f"chunks are saved to {store}" if config.params.rolling.asyncio.enable_io else ""
         notify(f"replaying {source.describe()}" + (f"; {where}" if where else ""))
         warmup()

@@ -37,9 +37,29 @@ def demo(args: list[str]) -> None:
     _run(BIN / "rolling-bonxai", "demo", *args)
 
 
+def _ensure_postgresql() -> None:
+    """Install Debian's PostgreSQL server if ``initdb`` is missing (root on Debian/Ubuntu only).
+
+    The tests start and stop their own server (tests/storage/pg_server.py); without the
+    binaries those tests skip, saying why. Never fails the run: it only tries.
+    """
+    from shutil import which
+
+    have = which("initdb") or any(Path("/usr/lib/postgresql").glob("*/bin/initdb"))
+    if have or os.name == "nt" or which("apt-get") is None or os.geteuid() != 0:
+        return
+    cmd = ["apt-get", "install", "-y", "--no-install-recommends", "postgresql"]
+    print("+", " ".join(cmd), flush=True)
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    if subprocess.run(cmd, cwd=ROOT, env=env, check=False).returncode != 0:
+        _run("apt-get", "update")  # the package lists may be missing or stale
+        subprocess.run(cmd, cwd=ROOT, env=env, check=False)
+
+
 def test(args: list[str]) -> None:
     """Install the package with its dev tools and run format, lint, type and test checks."""
-    _ensure_venv("-e", ".[plot,bag]", "--group", "dev")
+    _ensure_postgresql()
+    _ensure_venv("-e", ".[plot,bag,pg]", "--group", "dev")
     _run(BIN / "ruff", "format", "--check", "src", "tests", "benchmarks", "tasks.py")
     _run(BIN / "ruff", "check", "src", "tests", "benchmarks", "tasks.py")
     _run(BIN / "mypy")

@@ -52,7 +52,8 @@ def _ensure_postgresql() -> None:
     print("+", " ".join(cmd), flush=True)
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
     if subprocess.run(cmd, cwd=ROOT, env=env, check=False).returncode != 0:
-        _run("apt-get", "update")  # the package lists may be missing or stale
+        print("+ apt-get update", flush=True)  # the package lists may be missing or stale
+        subprocess.run(["apt-get", "update"], cwd=ROOT, env=env, check=False)
         subprocess.run(cmd, cwd=ROOT, env=env, check=False)
 
 

@@ -675,6 +675,8 @@ class RollingOccupancyMap:
             return
         if self._active.get(result.key) is not False:  # gone or written to meanwhile
             return
+        if result.source != "disk" or self._store is None or not self._store.adopt(result.key):
+            return  # saved since the read (or served from our own snapshot): keep ours
         if result.cells.voxels.shape[0]:
             self._map.set_cells(result.cells.voxels, result.cells.logodds)
         self._counters.folded_chunks += 1
@@ -713,6 +715,8 @@ class RollingOccupancyMap:
             self._retry_at[key] = time.monotonic() + _RETRY_S
             return 0
         cells = result.cells if result.cells is not None else ChunkCells.empty()
+        if result.source == "disk" and self._store is not None:
+            self._store.adopt(key)  # a shared store: later saves merge against these cells
         if cells.voxels.shape[0]:
             self._map.set_cells(cells.voxels, cells.logodds)
         # A chunk served from a pending or failed save may not be on disk yet.

@@ -82,6 +82,7 @@ def test_conflicting_saves_of_one_chunk_keep_both_robots_evidence(pg_url: str) -
     a, b = store(pg_url, poll_interval_s=0), store(pg_url, poll_interval_s=0)
     try:
         assert as_dict(a.read(key, 2)) == start and as_dict(b.read(key, 2)) == start
+        assert a.adopt(key) and b.adopt(key)  # what the map does when it takes the cells
         mine_a = {(1, 1, 1): 1500, (2, 2, 2): -700, (3, 3, 3): 3_400_000, (4, 4, 4): 900}
         mine_b = {(1, 1, 1): 1200, (2, 2, 2): 0, (3, 3, 3): 3_300_000, (5, 5, 5): -400}
         a.write(key, cells_bytes(mine_a), 3)  # base current: plain write
@@ -107,6 +108,18 @@ def test_conflicting_saves_of_one_chunk_keep_both_robots_evidence(pg_url: str) -
     finally:
         a.close()
         b.close()
+
+
+def test_a_read_older_than_our_own_save_is_not_adopted(pg_url: str) -> None:
+    key: Key = (2, 0, 0)
+    with store(pg_url, poll_interval_s=0) as s:
+        s.write(key, cells_bytes({(33, 1, 1): 10}), 1)
+        s.read(key, 2)  # e.g. a refresh load...
+        s.write(key, cells_bytes({(33, 1, 1): 20}), 3)  # ...overtaken by our own save
+        assert not s.adopt(key)  # the map must drop that read
+        s.read(key, 4)
+        assert s.adopt(key)
+        assert s.adopt(key)  # nothing left to adopt
 
 
 def test_concurrent_saves_from_threads_lose_no_evidence(pg_url: str) -> None:
@@ -160,14 +173,17 @@ def test_hostile_map_name_is_refused_before_any_sql(pg_server: PgServer, name: s
 
     import psycopg
 
+    def tables() -> set[str]:
+        with psycopg.connect(pg_server.base_url, autocommit=True) as conn:
+            rows = conn.execute(
+                "SELECT tablename FROM pg_tables WHERE schemaname = 'public'"
+            ).fetchall()
+        return {str(r[0]) for r in rows}
+
+    before = tables()
     with pytest.raises(ValueError, match="map name"):
         open_store(f"{pg_server.base_url}?map={quote(name)}", resolution=RES, chunk_size=CHUNK)
-    with psycopg.connect(pg_server.base_url, autocommit=True) as conn:
-        tables = conn.execute(
-            "SELECT count(*) FROM pg_tables WHERE tablename NOT LIKE 'rb\\_t%%' "
-            "AND schemaname = 'public'"
-        ).fetchone()
-    assert tables is not None and tables[0] == 0
+    assert tables() == before  # nothing created, nothing dropped
 
 
 def test_unreachable_server_names_host_and_port() -> None:

@@ -113,6 +113,14 @@ class ChunkStore(Protocol):
         """
         ...
 
+    def adopt(self, key: Key) -> bool:
+        """The map put the chunk's last read into memory: take it as the base of later saves.
+
+        Returns False if that read must not be used (this store saved the key since); True
+        otherwise (also when there is nothing to adopt, and always for a single-owner store).
+        """
+        ...
+
     def changed_elsewhere(self) -> frozenset[Key]:
         """Keys this process loaded or saved whose stored chunk holds evidence it lacks.
 

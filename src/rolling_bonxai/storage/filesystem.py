@@ -397,6 +397,11 @@ class FileChunkStore:
         """The base folder, as text (the :class:`~rolling_bonxai.storage.base.ChunkStore` API)."""
         return str(self._root)
 
+    def adopt(self, key: Key) -> bool:
+        """Always True: with one owner every read is current (nothing to remember)."""
+        del key
+        return True
+
     def changed_elsewhere(self) -> frozenset[Key]:
         """Always empty: a folder has one owner (the store lock), nobody else writes it."""
         return frozenset()

@@ -187,6 +187,9 @@ class PostgresChunkStore:
         self._index: dict[Key, tuple[int, ChunkTimestamp]] = {}  # key -> (version, stamp)
         self._base: dict[Key, tuple[int, bytes, bool]] = {}  # key -> (version, bytes, exact)
         self._changed: set[Key] = set()  # see changed_elsewhere()
+        # key -> (version, bytes, writes of the key when read): a read not yet taken as base
+        self._candidate: dict[Key, tuple[int, bytes, int]] = {}
+        self._writes: dict[Key, int] = {}  # key -> saves by this store (see adopt())
         self._seq_seen = 0
         self._bytes_written = 0
         self._bytes_read = 0
@@ -459,6 +462,26 @@ class PostgresChunkStore:
         with self._lock:
             return frozenset(self._changed)
 
+    def adopt(self, key: Key) -> bool:
+        """Take the chunk's last read as this robot's base: the map now holds those cells.
+
+        Called by the map when it puts a loaded chunk into memory. Refused (False) when this
+        store saved the key after that read: the read is older than what the map holds, so
+        the map must not use it either. True when there is nothing to adopt.
+        """
+        k: Key = (int(key[0]), int(key[1]), int(key[2]))
+        with self._lock:
+            candidate = self._candidate.pop(k, None)
+            if candidate is None:
+                return True
+            version, data, writes = candidate
+            if writes != self._writes.get(k, 0):
+                return False
+            self._base[k] = (version, data, True)
+            if self._index.get(k, (0,))[0] <= version:
+                self._changed.discard(k)
+            return True
+
     def forget(self, key: Key) -> None:
         """Drop the remembered base of ``key`` (its next save merges against empty)."""
         with self._lock:
@@ -557,8 +580,8 @@ class PostgresChunkStore:
         version = int(row[2])
         with self._lock:
             self._bytes_read += len(data)
-            self._base[k] = (version, data, True)
-            self._changed.discard(k)
+            if not self._read_only:
+                self._candidate[k] = (version, data, self._writes.get(k, 0))
             self._index[k] = (version, ChunkTimestamp(*(int(v) for v in row[3:7])))
         return data
 
@@ -640,6 +663,7 @@ class PostgresChunkStore:
             self._merges += merged
             # What this robot holds is ``mine``; the stored row is the merge when it differs.
             self._base[k] = (new_version, mine, not merged)
+            self._writes[k] = self._writes.get(k, 0) + 1
             if merged:
                 self._changed.add(k)
             else:

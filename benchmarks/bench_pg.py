@@ -96,9 +96,13 @@ def throughput(base_url: str, processes: int, count: int) -> dict[str, float]:
     }
 
 
-def _params_file(folder: Path) -> Path:
+def _params_file(folder: Path, max_range_m: float) -> Path:
     params = RollingParams().with_overrides(
-        **{"occupancy.resolution": RES, "rolling.coordinate_system.chunk_size": CHUNK}
+        **{
+            "occupancy.resolution": RES,
+            "rolling.coordinate_system.chunk_size": CHUNK,
+            "sensor_model.max_range": max_range_m,
+        }
     )
     path = folder / "params.yaml"
     path.write_text(dump_params(params), encoding="utf-8")
@@ -128,47 +132,25 @@ def _db_cells(url: str) -> Cells:
     return out
 
 
-def split_loop(base_url: str, folder: Path, scans: int) -> dict[str, Any]:
-    """Two robots (halves of the loop) at once vs one robot; the differing cells by cause."""
-    params = _params_file(folder)
-    half = scans // 2
-    tag = os.getpid()
-    duo, solo = f"{base_url}?map=loop_duo_{tag}", f"{base_url}?map=loop_solo_{tag}"
-    t0 = time.perf_counter()
-    robots = [_robot(params, duo, 0, half), _robot(params, duo, half, scans - half)]
-    merges = 0
-    for proc in robots:
-        out, err = proc.communicate(timeout=1800)
-        if proc.returncode != 0:
-            raise RuntimeError(out + err)
-        merges += err.count("merged our evidence into it")
-    duo_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    one = _robot(params, solo, 0, scans)
-    out, err = one.communicate(timeout=1800)
-    if one.returncode != 0:
+def _finish(proc: subprocess.Popen[str]) -> int:
+    out, err = proc.communicate(timeout=1800)
+    if proc.returncode != 0:
         raise RuntimeError(out + err)
-    solo_s = time.perf_counter() - t0
-    a, b = _db_cells(duo), _db_cells(solo)
-    opts = occupancy_options(RollingParams())
-    lo, hi = opts.clamp_min_logodds, opts.clamp_max_logodds
+    return err.count("merged our evidence into it")
+
+
+def _compare(a: Cells, b: Cells, clamp: tuple[int, int]) -> dict[str, Any]:
     occ_a = {k for k, v in a.items() if v > 0}
     occ_b = {k for k, v in b.items() if v > 0}
     common = set(a) & set(b)
     differ = [k for k in common if a[k] != b[k]]
-    at_clamp = [k for k in differ if a[k] in (lo, hi) or b[k] in (lo, hi)]
+    at_clamp = [k for k in differ if a[k] in clamp or b[k] in clamp]
     flips = [k for k in differ if (a[k] > 0) != (b[k] > 0)]
     return {
-        "scans": scans,
-        "robots_wall_s": duo_s,
-        "one_robot_wall_s": solo_s,
-        "merged_saves": merges,
-        "cells_two_robots": len(a),
-        "cells_one_robot": len(b),
-        "cells_only_two_robots": len(set(a) - set(b)),
-        "cells_only_one_robot": len(set(b) - set(a)),
-        "occupied_two_robots": len(occ_a),
-        "occupied_one_robot": len(occ_b),
+        "cells": [len(a), len(b)],
+        "cells_only_in_first": len(set(a) - set(b)),
+        "cells_only_in_second": len(set(b) - set(a)),
+        "occupied": [len(occ_a), len(occ_b)],
         "jaccard_occupied": len(occ_a & occ_b) / max(1, len(occ_a | occ_b)),
         "cells_differing": len(differ),
         "differing_with_a_clamped_value": len(at_clamp),
@@ -176,6 +158,41 @@ def split_loop(base_url: str, folder: Path, scans: int) -> dict[str, Any]:
         "median_abs_difference": float(np.median([abs(a[k] - b[k]) for k in differ]))
         if differ
         else 0.0,
+    }
+
+
+def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> dict[str, Any]:
+    """Two robots (halves of the loop) at once, the same two one after the other, one robot.
+
+    "at once" vs "one robot" is the target; "one after the other" vs "one robot" shows what
+    the split alone costs (the second robot starts with its own window), and "at once" vs
+    "one after the other" what mapping at the same time costs (the clamping order).
+    """
+    params = _params_file(folder, max_range_m)
+    half = scans // 2
+    tag = f"{os.getpid()}_{int(max_range_m)}"
+    duo, seq, solo = (f"{base_url}?map=loop_{n}_{tag}" for n in ("duo", "seq", "solo"))
+    t0 = time.perf_counter()
+    robots = [_robot(params, duo, 0, half), _robot(params, duo, half, scans - half)]
+    merges = sum(_finish(proc) for proc in robots)
+    duo_s = time.perf_counter() - t0
+    _finish(_robot(params, seq, 0, half))
+    _finish(_robot(params, seq, half, scans - half))
+    t0 = time.perf_counter()
+    _finish(_robot(params, solo, 0, scans))
+    solo_s = time.perf_counter() - t0
+    a, s, b = _db_cells(duo), _db_cells(seq), _db_cells(solo)
+    opts = occupancy_options(RollingParams())
+    clamp = (opts.clamp_min_logodds, opts.clamp_max_logodds)
+    return {
+        "scans": scans,
+        "max_range_m": max_range_m,
+        "robots_at_once_wall_s": duo_s,
+        "one_robot_wall_s": solo_s,
+        "merged_saves": merges,
+        "at_once_vs_one_robot": _compare(a, b, clamp),
+        "one_after_the_other_vs_one_robot": _compare(s, b, clamp),
+        "at_once_vs_one_after_the_other": _compare(a, s, clamp),
     }
 
 
@@ -219,7 +236,9 @@ def main() -> int:
         doc["throughput"] = [throughput(server.base_url, n, count) for n in (1, 4)]
         if (LOOP / "Scans").is_dir():
             with tempfile.TemporaryDirectory() as tmp:
-                doc["split_loop"] = split_loop(server.base_url, Path(tmp), scans)
+                doc["split_loop"] = [
+                    split_loop(server.base_url, Path(tmp), scans, r) for r in (30.0, 8.0)
+                ]
                 doc["latency"] = latency(server.base_url, Path(tmp), scans)
         else:
             doc["split_loop"] = f"skipped: {LOOP} is absent"

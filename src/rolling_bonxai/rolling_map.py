@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -987,12 +988,56 @@ class RollingOccupancyMap:
                 if self._io is not None:
                     self._close_io(errors)
 
+    def save_unsaved(self, folder: Path | str) -> frozenset[ChunkKey]:
+        """Write the chunks a failed :meth:`close` kept in memory into a local folder store.
+
+        For a database that went away: after ``close()`` raised
+        :class:`~rolling_bonxai.chunk_io.UnsavedChunksError`, this writes those chunks to
+        ``folder`` (a :class:`~rolling_bonxai.storage.filesystem.FileChunkStore` with this
+        map's geometry); ``rolling-bonxai store copy FOLDER URL --replace`` puts them into the
+        database once it is back.
+
+        Args:
+            folder: A new or compatible chunk store folder.
+
+        Returns:
+            The keys written (empty without I/O or when nothing was left unsaved).
+
+        Raises:
+            StorageError: If the folder cannot be written.
+        """
+        if self._io is None:
+            return frozenset()
+        from rolling_bonxai.grid.bonxai_format import encode_cells
+        from rolling_bonxai.storage.filesystem import FileChunkStore
+
+        keys = sorted(self._io.unsaved_keys() | self._io.pending_saves())
+        written: list[ChunkKey] = []
+        if not keys:
+            return frozenset()
+        with FileChunkStore(
+            folder, resolution=self._coords.resolution, chunk_size=self._coords.chunk_size
+        ) as rescue:
+            for key in keys:
+                snap = self._io.snapshot(key)
+                if snap is None:
+                    continue
+                data = encode_cells(snap.voxels, snap.logodds, self._coords.resolution)
+                rescue.write(key, data, self._clock_ns())
+                written.append(key)
+        log.warning("wrote %d unsaved chunks to %s", len(written), folder)
+        return frozenset(written)
+
     def _close_io(self, errors: dict[ChunkKey, Exception]) -> None:
         """Close the I/O; raise one error naming every chunk that is not on disk."""
         assert self._io is not None
         try:
             self._io.close()
         except UnsavedChunksError as err:
+            err.add_note(
+                "RollingOccupancyMap.save_unsaved(folder) writes them to a local folder; "
+                "'rolling-bonxai store copy FOLDER URL --replace' puts them back later"
+            )
             if not errors:
                 raise
             keys = err.keys | frozenset(errors)

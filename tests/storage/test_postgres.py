@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -292,3 +293,36 @@ def test_a_robot_folds_in_another_robots_save_of_a_chunk_it_holds(pg_url: str) -
             assert b.stats().folded_chunks > 0
             assert _cells_dict(b) == _cells_dict(a)
             assert not store_b.changed_elsewhere()
+
+
+def test_close_during_an_outage_names_the_chunks_and_they_can_be_rescued(
+    pg_url: str, pg_server: PgServer, tmp_path: Path
+) -> None:
+    from rolling_bonxai.chunk_io import UnsavedChunksError
+
+    origin = np.zeros(3)
+    rm = RollingOccupancyMap(_pg_params(pg_url))  # type: ignore[arg-type]
+    rm.insert_point_cloud(ring_scan(origin, 1.0, seed=0), origin)
+    want = _cells_dict(rm)
+    pg_server.stop()
+    try:
+        with pytest.raises(UnsavedChunksError) as info:
+            rm.close()
+        assert info.value.keys and "(0, 0, 0)" in str(info.value)
+        assert "save_unsaved" in "".join(getattr(info.value, "__notes__", []))
+        rescued = rm.save_unsaved(tmp_path / "rescue")
+        assert rescued == info.value.keys
+    finally:
+        pg_server.start()
+    from typer.testing import CliRunner
+
+    from rolling_bonxai.cli import app
+
+    result = CliRunner().invoke(
+        app, ["store", "copy", str(tmp_path / "rescue"), pg_url, "--replace"]
+    )
+    assert result.exit_code == 0, result.output
+    with RollingOccupancyMap(_pg_params(pg_url)) as again:  # type: ignore[arg-type]
+        again.insert_point_cloud(np.zeros((0, 3)), origin)
+        assert again.wait_for_loads(timeout_s=60)
+        assert _cells_dict(again) == want

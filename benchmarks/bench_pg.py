@@ -211,10 +211,16 @@ def latency(base_url: str, folder: Path, scans: int) -> dict[str, Any]:
                 **overrides,
             }
         )
-        result = run_replay(ReplayConfig(paths=[LOOP], params=params, max_scans=scans))
+        times: list[float] = []
+        result = run_replay(
+            ReplayConfig(paths=[LOOP], params=params, max_scans=scans),
+            on_scan=lambda report, into=times: into.append(report.insert_ms),
+        )
         s = result.summary
         out[name] = {
             "mean_insert_ms": s.mean_insert_ms,
+            "median_insert_ms": float(np.median(times)),
+            "p99_insert_ms": float(np.percentile(times, 99)),
             "worst_insert_ms": s.worst_insert_ms,
             "chunks_saved": s.chunks_saved,
             "chunks_loaded": s.chunks_loaded,
@@ -227,18 +233,21 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--only-latency", action="store_true", help="skip parts 1 and 2")
     args = parser.parse_args()
     count = 100 if args.quick else 400
     scans = 120 if args.quick else 314
     server, top = launch()
     doc: dict[str, Any] = {"machine": machine_info()}
     try:
-        doc["throughput"] = [throughput(server.base_url, n, count) for n in (1, 4)]
+        if not args.only_latency:
+            doc["throughput"] = [throughput(server.base_url, n, count) for n in (1, 4)]
         if (LOOP / "Scans").is_dir():
             with tempfile.TemporaryDirectory() as tmp:
-                doc["split_loop"] = [
-                    split_loop(server.base_url, Path(tmp), scans, r) for r in (30.0, 8.0)
-                ]
+                if not args.only_latency:
+                    doc["split_loop"] = [
+                        split_loop(server.base_url, Path(tmp), scans, r) for r in (30.0, 8.0)
+                    ]
                 doc["latency"] = latency(server.base_url, Path(tmp), scans)
         else:
             doc["split_loop"] = f"skipped: {LOOP} is absent"

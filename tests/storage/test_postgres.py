@@ -326,3 +326,44 @@ def test_close_during_an_outage_names_the_chunks_and_they_can_be_rescued(
         again.insert_point_cloud(np.zeros((0, 3)), origin)
         assert again.wait_for_loads(timeout_s=60)
         assert _cells_dict(again) == want
+
+
+def test_failed_saves_are_retried_by_the_mapping_loop_itself(
+    pg_url: str, pg_server: PgServer
+) -> None:
+    """No flush: the inserts' poll re-queues failed saves with a growing pause."""
+    import time
+
+    origin = np.zeros(3)
+    with RollingOccupancyMap(_pg_params(pg_url)) as rm:  # type: ignore[arg-type]
+        rm.insert_point_cloud(ring_scan(origin, 1.0, seed=0), origin)
+        pg_server.stop()
+        try:
+            assert not rm.flush(timeout_s=60)
+            assert rm.stats().unsaved_chunks > 0
+        finally:
+            pg_server.start()
+        deadline = time.monotonic() + 120
+        while rm.stats().unsaved_chunks and time.monotonic() < deadline:
+            rm.insert_point_cloud(np.zeros((0, 3)), origin)  # the mapping loop polls
+            time.sleep(0.05)
+        stats = rm.stats()
+        assert stats.unsaved_chunks == 0 and stats.pending_saves == 0
+        assert stats.io is not None and stats.io.retry_rounds >= 1
+
+
+def test_storage_url_parameter_is_validated() -> None:
+    from rolling_bonxai.config import RollingParams
+    from rolling_bonxai.errors import ConfigError
+
+    ok = RollingParams().with_overrides(
+        **{
+            "rolling.storage.url": "postgresql://robot@db:5432/fleet?map=a",
+            "rolling.asyncio.enable_io": True,
+        }
+    )
+    assert ok.rolling.storage.target.startswith("postgresql://")
+    with pytest.raises(ConfigError, match="not a store URL"):
+        RollingParams().with_overrides(**{"rolling.storage.url": "mysql://x/y"})
+    with pytest.raises(ConfigError, match="holds a password"):
+        RollingParams().with_overrides(**{"rolling.storage.url": "postgresql://u:pw@h/db"})

@@ -392,6 +392,24 @@ class FileChunkStore:
         """The base folder."""
         return self._root
 
+    @property
+    def location(self) -> str:
+        """The base folder, as text (the :class:`~rolling_bonxai.storage.base.ChunkStore` API)."""
+        return str(self._root)
+
+    def adopt(self, key: Key) -> bool:
+        """Always True: with one owner every read is current (nothing to remember)."""
+        del key
+        return True
+
+    def changed_elsewhere(self) -> frozenset[Key]:
+        """Always empty: a folder has one owner (the store lock), nobody else writes it."""
+        return frozenset()
+
+    def describe_key(self, key: Key) -> str:
+        """The chunk's file path, for messages."""
+        return str(self.chunk_path(key))
+
     @staticmethod
     def key_name(key: Key) -> str:
         """``"<x>_<y>_<z>"`` in plain decimal, e.g. ``"-3_7_-2"``."""

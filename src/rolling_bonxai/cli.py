@@ -397,7 +397,7 @@ def _viewer(err: Console, foxglove: str | None, mcap: Path | None) -> Iterator[l
 # commands
 
 
-@app.command()
+@app.command(short_help="A simulated city drive: map, pictures, revisit check.")
 def demo(
     out: Annotated[
         Path, typer.Option(help="Output folder; the chunk store is <out>/chunks (wiped first).")
@@ -501,7 +501,7 @@ class PoseFile(StrEnum):
     odom = "odom"
 
 
-@app.command()
+@app.command(short_help="Map a PCD + KITTI folder or ROS bags into a store.")
 def replay(
     paths: Annotated[
         list[Path],
@@ -657,7 +657,7 @@ def _threshold_logodds(probability: float) -> int:
     return int(logodds(probability))
 
 
-@app.command()
+@app.command(short_help="The live ROS 2 node (Cyclone DDS, no ROS needed).")
 def node(
     params: ParamsOption = None,
     set_values: SetOption = None,
@@ -725,7 +725,7 @@ def node(
         raise typer.Exit(stop.exit_code)
 
 
-@app.command()
+@app.command(short_help="Check a store: chunks, cells, integrity; --png.")
 def inspect(
     store: Annotated[
         str,
@@ -825,7 +825,7 @@ class ExportFormat(StrEnum):
     bonxai = "bonxai"
 
 
-@app.command()
+@app.command(short_help="A store as PLY / PCD, or an upstream Bonxai file.")
 def export(
     store: Annotated[
         str,
@@ -922,7 +922,7 @@ def _parse_bbox(text: str) -> tuple[float, float, float, float, float, float]:
     return x0, y0, z0, x1, y1, z1
 
 
-@app.command("import-cpp")
+@app.command("import-cpp", short_help="A C++ Rolling-Bonxai folder into a store.")
 def import_cpp(
     source: Annotated[Path, typer.Argument(help="C++ Rolling-Bonxai chunk folder (read only).")],
     destination: Annotated[Path, typer.Argument(help="New chunk store folder to write.")],
@@ -966,7 +966,7 @@ def import_cpp(
     )
 
 
-@app.command("import-bonxai")
+@app.command("import-bonxai", short_help="An upstream Bonxai file into a store.")
 def import_bonxai(
     grid_file: Annotated[Path, typer.Argument(help="Upstream Bonxai ProbabilisticMap file.")],
     destination: Annotated[Path, typer.Argument(help="New chunk store folder to write.")],
@@ -989,7 +989,7 @@ store_app = typer.Typer(help="Move maps between chunk stores (folders and databa
 app.add_typer(store_app, name="store")
 
 
-@store_app.command("copy")
+@store_app.command("copy", short_help="Copy a map between a folder and a database.")
 def store_copy(
     source: Annotated[
         str, typer.Argument(help="Folder, file:///path or postgresql://...?map= URL (read only).")
@@ -1030,7 +1030,7 @@ def store_copy(
         raise _fail(f"{len(report.unreadable)} chunks could not be read", EXIT_FAILED)
 
 
-@app.command("dump-params")
+@app.command("dump-params", short_help="The default parameters as a ROS 2 params YAML.")
 def dump_params_command(
     out: Annotated[
         Path | None, typer.Option(help="Write to this file instead of standard output.")

@@ -10,20 +10,23 @@ from rolling_bonxai.cli import app
 runner = CliRunner()
 
 COMMANDS = [
-    "demo",
-    "replay",
-    "node",
-    "inspect",
-    "export",
-    "import-cpp",
-    "import-bonxai",
-    "dump-params",
+    [],
+    ["demo"],
+    ["replay"],
+    ["node"],
+    ["inspect"],
+    ["export"],
+    ["import-cpp"],
+    ["import-bonxai"],
+    ["dump-params"],
+    ["store"],
+    ["store", "copy"],
 ]
 
 
-@pytest.mark.parametrize("command", COMMANDS)
-def test_help_at_80_columns_is_never_cut(command: str) -> None:
-    result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "80", "NO_COLOR": "1"})
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "top")
+def test_help_at_80_columns_is_never_cut(command: list[str]) -> None:
+    result = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "80", "NO_COLOR": "1"})
     assert result.exit_code == 0, result.output
     assert "…" not in result.output
     assert max(len(line) for line in result.output.splitlines()) <= 80

@@ -77,6 +77,7 @@ _MAX_SEARCH_RADIUS = 16
 _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
+_EVICTION_SHARE = 0.5  # time for evictions per scan, as a share of the update time
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
 _INT32_VOXEL_REACH = 2.0**31 - 2  # voxel indices (with a margin for rounding) fit int32
@@ -415,7 +416,7 @@ class RollingOccupancyMap:
                 result = self._integrate(cloud, sensor, range_m)
             self._last_integrate_s = time.perf_counter() - integrate_started
             with self._writing():
-                self._drain_evictions(self._eviction_share(moved))
+                self._drain_evictions(self._eviction_share(moved), self._eviction_budget_s())
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -561,11 +562,14 @@ class RollingOccupancyMap:
             self._evicting[key] = self._active.pop(key)
         return len(keys)
 
-    def _drain_evictions(self, count: int) -> None:
+    def _drain_evictions(self, count: int, budget_s: float = math.inf) -> None:
         """Take up to ``count`` deactivated chunks out of the grid, oldest first.
 
-        Dirty ones are handed to the saver. More are taken while the backlog exceeds two
-        transitions' worth of chunks, which bounds the memory of chunks on their way out.
+        Stops early once ``budget_s`` seconds are spent (after at least one chunk), so one
+        scan never pays for a whole transition. Dirty ones are handed to the saver. More
+        are taken, whatever the count and budget, while the backlog exceeds
+        ``_eviction_backlog_bound`` chunks, which bounds the memory of chunks on their way
+        out.
 
         Exception-safe at every step: a chunk's cells are copied and handed to the saver
         first, the chunk is then marked clean, and only then are its cells removed and the
@@ -573,10 +577,13 @@ class RollingOccupancyMap:
         tracked (and the next call resumes it: at worst the same snapshot is saved twice) or
         gone from memory with its snapshot in the saver.
         """
-        radius = max(self._policy.radius, 1)
-        backlog_bound = 2 * (2 * radius + 1) ** 2
+        backlog_bound = self._eviction_backlog_bound()
+        deadline = time.perf_counter() + budget_s
         taken = 0
-        while self._evicting and (taken < count or len(self._evicting) > backlog_bound):
+        while self._evicting and (
+            (taken < count and (taken == 0 or time.perf_counter() < deadline))
+            or len(self._evicting) > backlog_bound
+        ):
             key, dirty = next(iter(self._evicting.items()))
             lo, hi = self._coords.chunk_voxel_bounds(key)
             if dirty and self._io is not None:
@@ -584,9 +591,19 @@ class RollingOccupancyMap:
                 self._io.submit_save(key, ChunkCells(voxels, values))
                 self._evicting[key] = False  # saved; only the removal is left
                 self._counters.chunks_saved += 1
-            self._map.grid.take_box(lo, hi, remove=True)
+            self._map.grid.remove_box(lo, hi)
             del self._evicting[key]
             taken += 1
+
+    def _eviction_backlog_bound(self) -> int:
+        """Most deactivated chunks whose cells may wait in the grid.
+
+        Two faces of the window (two transitions' worth), or the window itself when that is
+        larger (a diagonal jump of a 3-D window deactivates several faces at once): chunks
+        on their way out never hold more memory than the active ones.
+        """
+        radius = max(self._policy.radius, 1)
+        return max(2 * (2 * radius + 1) ** 2, len(self._wanted))
 
     def _eviction_share(self, transition: bool) -> int:
         """How many deactivated chunks to take out after this scan.
@@ -598,6 +615,15 @@ class RollingOccupancyMap:
         if transition:
             return 0
         return math.ceil(len(self._evicting) / _EVICTION_SPREAD_SCANS)
+
+    def _eviction_budget_s(self) -> float:
+        """Time a scan may spend on evictions: a share of the last update's time.
+
+        Unlimited in deterministic mode (the count alone decides, on any machine speed).
+        """
+        if self._deterministic:
+            return math.inf
+        return _EVICTION_SHARE * self._last_integrate_s
 
     def _merge_finished_loads(self, budget_s: float | None = None) -> int:
         """Promote finished loads that are still wanted; note failed saves.

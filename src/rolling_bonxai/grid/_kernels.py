@@ -981,6 +981,112 @@ def take_box_ordered(
     return count
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _popcount(word: np.uint64) -> Int:
+    count = 0
+    while word:
+        word &= word - np.uint64(1)
+        count += 1
+    return count
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box_block_cells(
+    mask: np.ndarray,
+    b: Int,
+    x0: Int,
+    y0: Int,
+    z0: Int,
+    box: tuple[Int, Int, Int, Int, Int, Int],
+    remove: bool,
+) -> Int:
+    """Cells of block ``b`` (lowest voxel x0, y0, z0) inside ``box``; ``remove`` clears them."""
+    inside = (x0 >= box[0] and x0 + 8 <= box[3] and y0 >= box[1] and y0 + 8 <= box[4]) and (
+        z0 >= box[2] and z0 + 8 <= box[5]
+    )
+    found = 0
+    for w in range(MASK_WORDS):
+        word = mask[b, w]
+        if word == 0:
+            continue
+        if inside:
+            found += _popcount(word)
+            if remove:
+                mask[b, w] = np.uint64(0)
+            continue
+        keep = word
+        while word:
+            k = _lowest_bit_index(word)
+            bit = np.uint64(1) << np.uint64(k)
+            word ^= bit
+            ci = w * 64 + k
+            if _in_box(x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box):
+                keep ^= bit
+                found += 1
+        if remove:
+            mask[b, w] = keep
+    return found
+
+
+@njit(cache=True, nogil=True)
+def count_box_cells(
+    table: np.ndarray, block_coords: np.ndarray, mask: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> Int:
+    """Number of existing cells in the half-open voxel box [lo, hi) (hash lookups per block).
+
+    Sizes the outputs of ``take_box_ordered`` exactly, so no oversized buffer is written.
+    """
+    box = _box(lo, hi)
+    count = 0
+    for bx in range(box[0] >> 3, ((box[3] - 1) >> 3) + 1):
+        for by in range(box[1] >> 3, ((box[4] - 1) >> 3) + 1):
+            for bz in range(box[2] >> 3, ((box[5] - 1) >> 3) + 1):
+                b = _find_block(table, block_coords, bx, by, bz)
+                if b >= 0:
+                    count += _box_block_cells(mask, b, bx << 3, by << 3, bz << 3, box, False)
+    return count
+
+
+@njit(cache=True, nogil=True)
+def remove_box(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> Int:
+    """Delete every cell in the voxel box [lo, hi) and the blocks left empty; no output.
+
+    The same cells and blocks go as with ``take_box_ordered(..., remove=True)``; only the
+    indices of the remaining blocks may differ (each removal moves the last block into
+    the hole). Returns the number of cells deleted.
+    """
+    box = _box(lo, hi)
+    removed = 0
+    for bx in range(box[0] >> 3, ((box[3] - 1) >> 3) + 1):
+        for by in range(box[1] >> 3, ((box[4] - 1) >> 3) + 1):
+            for bz in range(box[2] >> 3, ((box[5] - 1) >> 3) + 1):
+                b = _find_block(table, block_coords, bx, by, bz)
+                if b < 0:
+                    continue
+                removed += _box_block_cells(mask, b, bx << 3, by << 3, bz << 3, box, True)
+                left = False
+                for w in range(MASK_WORDS):
+                    if mask[b, w]:
+                        left = True
+                        break
+                if not left:
+                    _remove_block(
+                        table, block_coords, logodds, mask, touched, touched_scan, meta, b
+                    )
+    meta[META_CELLS] -= removed
+    return removed
+
+
 @njit(cache=True, nogil=True)
 def bonxai_layout(voxels: np.ndarray) -> tuple[Int, Int, bool]:
     """Count roots and leaves of cells in Bonxai file order (see ``take_box_ordered``).

@@ -62,7 +62,7 @@ class _GridArrays(NamedTuple):
 class VoxelGrid:
     """Sparse grid of int32 log-odds cells keyed by int32 voxel index."""
 
-    __slots__ = ("_arrays", "_meta", "_take")
+    __slots__ = ("_arrays", "_meta")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS) -> None:
         capacity = max(8, int(initial_blocks))
@@ -80,8 +80,6 @@ class VoxelGrid:
             shadow_blocks=np.zeros(capacity, dtype=np.int32),
         )
         self._meta = np.zeros(2, dtype=np.int64)
-        # Reused output buffers of ``take_box`` removals (grown on demand, results copied out).
-        self._take = _take_buffers(0)
 
     # ----------------------------------------------------------------- size and memory
     @property
@@ -239,36 +237,41 @@ class VoxelGrid:
     ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         """Cells in the voxel box [lo, hi), in Bonxai file order; optionally delete them.
 
-        Cost grows with the blocks of the box (hash lookups), not with the whole grid. A read
-        (``remove=False``) uses buffers of its own, so readers on several threads may call it
-        at once; a removal (the single writer) reuses the grid's buffers.
+        Cost grows with the blocks of the box (hash lookups), not with the whole grid. The
+        cells are counted first and written once into arrays of exactly that size (no
+        oversized scratch buffer, no second copy), so readers on several threads may call it
+        at once with ``remove=False``; a removal is the single writer's.
 
         Returns:
             (K, 3) int32 voxels and (K,) int32 log-odds.
         """
         box_lo = np.asarray(lo, dtype=np.int64)
         box_hi = np.asarray(hi, dtype=np.int64)
-        volume = int(np.prod(np.maximum(box_hi - box_lo, 0)))
-        bound = min(volume, self.cell_count)
-        buffers = self._take if remove else _take_buffers(0)
-        if bound > buffers[1].shape[0]:
-            buffers = _take_buffers(bound)  # both together: never one bigger than the other
-            if remove:
-                self._take = buffers
-        out_voxels, out_values = buffers
         count = 0
-        if bound:
-            count = int(
-                k.take_box_ordered(
-                    *self.kernel_arrays, box_lo, box_hi, out_voxels, out_values, remove
-                )
-            )
-        return out_voxels[:count].copy(), out_values[:count].copy()
+        if self.cell_count and np.all(box_hi > box_lo):
+            a = self._arrays
+            count = int(k.count_box_cells(a.table, a.block_coords, a.mask, box_lo, box_hi))
+        out_voxels = np.empty((count, 3), dtype=np.int32)
+        out_values = np.empty(count, dtype=np.int32)
+        if count:
+            k.take_box_ordered(*self.kernel_arrays, box_lo, box_hi, out_voxels, out_values, remove)
+        elif remove:
+            self.remove_box(box_lo, box_hi)  # blocks without cells, if any, go all the same
+        return out_voxels, out_values
 
+    def remove_box(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> int:
+        """Delete the cells in the voxel box [lo, hi) without copying them out.
 
-def _take_buffers(size: int) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-    """(size, 3) voxel and (size,) value output buffers of ``take_box``."""
-    return np.zeros((size, 3), dtype=np.int32), np.zeros(size, dtype=np.int32)
+        The same cells and blocks go as with ``take_box(lo, hi, remove=True)``.
+
+        Returns:
+            The number of cells deleted.
+        """
+        box_lo = np.asarray(lo, dtype=np.int64)
+        box_hi = np.asarray(hi, dtype=np.int64)
+        if not self.block_count or not np.all(box_hi > box_lo):
+            return 0
+        return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
 
 
 def _table_size_for(blocks: int) -> int:

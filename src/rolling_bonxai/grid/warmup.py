@@ -59,4 +59,6 @@ def warmup() -> None:
     lo, hi = np.array([-4, -4, -4]), np.array([4, 4, 4])
     occupancy.grid.take_box(lo, hi, remove=False)
     occupancy.grid.take_box(lo, hi, remove=True)
+    occupancy.set_cells(voxels, values)
+    occupancy.grid.remove_box(lo, hi)
     ray_voxels((0, 0, 0), (3, 1, 0))

@@ -1,0 +1,203 @@
+"""Per-scan latency of the rolling map on real data and a synthetic drive, against the single map.
+
+Usage:
+    .venv/bin/python benchmarks/bench_latency.py                    # real data, 3 runs
+    .venv/bin/python benchmarks/bench_latency.py --workload drive   # synthetic 32x512 drive
+    .venv/bin/python benchmarks/bench_latency.py --runs 1 --max-scans 150
+
+Workloads:
+
+- **real** (default): the 457 Livox Avia keyframes of ``hku_avia_main_building`` (read
+  with ``ScanDataset``, world frame, origin = pose translation) at 5 cm voxels, 4 m chunks,
+  neighbourhood radius 4, 15 m range, disk on.
+- **drive**: ``sim.city_world`` driven along ``sim.city_path`` with a 32x512 spinning LiDAR
+  at 0.1 m voxels, 8 m range, 5 m chunks, radius 2, a scan every 2 m.
+
+Each run inserts every scan into a plain ``OccupancyMap`` and into a
+``RollingOccupancyMap`` (same scans, same process, alternating order between runs), flat out
+(no sensor pacing). Per-scan times are wall times of ``insert_point_cloud``. Reported: the
+median, p95, p99 and worst rolling scan and their ratios to the median, the p95 of scans
+that crossed a chunk border (transitions) against the p95 of the others, and rolling /
+single total time. Figures are medians over the runs; the 1-minute load average is printed
+with each run (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from _common import AVIA_DIR, machine_info
+
+from rolling_bonxai import OccupancyMap, RollingOccupancyMap, RollingParams, sim, warmup
+from rolling_bonxai.adapters import ScanDataset
+from rolling_bonxai.rolling_map import occupancy_options
+
+Scans = list[tuple[np.ndarray, np.ndarray]]
+
+
+def real_scans(max_scans: int | None) -> Scans:
+    dataset = ScanDataset(AVIA_DIR)
+    count = len(dataset) if max_scans is None else min(max_scans, len(dataset))
+    return [(dataset[i].points, dataset[i].world_from_body[:3, 3].copy()) for i in range(count)]
+
+
+def drive_scans(args: argparse.Namespace) -> Scans:
+    world = sim.city_world(seed=0)
+    path = sim.city_path(world, args.distance, step_m=args.step)
+    out: Scans = []
+    for pose in path.world_from_sensor[: args.max_scans]:
+        points = sim.spinning_lidar(world, pose, rows=32, cols=512, max_range_m=args.max_range)
+        out.append((points, pose[:3, 3].copy()))
+    return out
+
+
+def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
+    return RollingParams().with_overrides(
+        **{
+            "occupancy.resolution": args.resolution,
+            "rolling.coordinate_system.chunk_size": args.chunk_size,
+            "rolling.loading_policy.neighborhood.radius": args.radius,
+            "rolling.asyncio.enable_io": True,
+            "rolling.storage.full_save_folder_path": str(root),
+            "sensor_model.max_range": args.max_range,
+        }
+    )
+
+
+def run_single(scans: Scans, args: argparse.Namespace, params: RollingParams) -> list[float]:
+    single = OccupancyMap(args.resolution, occupancy_options(params))
+    times = []
+    for points, origin in scans:
+        t0 = time.perf_counter()
+        single.insert_point_cloud(points, origin, args.max_range)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def run_rolling(
+    scans: Scans, params: RollingParams
+) -> tuple[list[float], list[bool], list[float], list[float]]:
+    times, moved, integrate, maintenance = [], [], [], []
+    with RollingOccupancyMap(params) as rolling:
+        for points, origin in scans:
+            t0 = time.perf_counter()
+            stats = rolling.insert_point_cloud(points, origin)
+            times.append(time.perf_counter() - t0)
+            moved.append(stats.transition)
+            integrate.append(stats.integrate_s)
+            maintenance.append(stats.maintenance_s)
+    return times, moved, integrate, maintenance
+
+
+def summarize(
+    single: list[float],
+    rolling: list[float],
+    moved: list[bool],
+    integrate: list[float],
+    maintenance: list[float],
+) -> dict[str, float]:
+    ms = 1e3 * np.asarray(rolling)
+    median = float(np.median(ms))
+    border = ms[np.asarray(moved)]
+    other = ms[~np.asarray(moved)]
+    p95_border = float(np.percentile(border, 95)) if border.size else float("nan")
+    p95_other = float(np.percentile(other, 95)) if other.size else float("nan")
+    return {
+        "single_total_s": float(sum(single)),
+        "rolling_total_s": float(sum(rolling)),
+        "rolling_over_single": float(sum(rolling) / sum(single)),
+        "single_median_ms": float(1e3 * statistics.median(single)),
+        "median_ms": median,
+        "p95_ms": float(np.percentile(ms, 95)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "worst_ms": float(ms.max()),
+        "p99_over_median": float(np.percentile(ms, 99)) / median,
+        "worst_over_median": float(ms.max()) / median,
+        "worst_scan": int(ms.argmax()),
+        "transitions": int(border.size),
+        "p95_border_over_p95_other": p95_border / p95_other,
+        "median_border_over_median_other": float(np.median(border)) / float(np.median(other))
+        if border.size and other.size
+        else float("nan"),
+        "integrate_total_s": float(sum(integrate)),
+        "maintenance_total_s": float(sum(maintenance)),
+    }
+
+
+def iterate_runs(scans: Scans, args: argparse.Namespace) -> Iterator[dict[str, float]]:
+    for run in range(args.runs):
+        root = Path(tempfile.mkdtemp(prefix="bench-latency-"))
+        params = make_params(root, args)
+        load = os.getloadavg()[0]
+        if run % 2 == 0:
+            single = run_single(scans, args, params)
+            rolling = run_rolling(scans, params)
+        else:
+            rolling = run_rolling(scans, params)
+            single = run_single(scans, args, params)
+        shutil.rmtree(root)
+        yield summarize(single, *rolling) | {"load_1min": load}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--workload", choices=("real", "drive"), default="real")
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--max-scans", type=int, default=None, help="first N scans only")
+    parser.add_argument("--resolution", type=float, help="voxel size, m")
+    parser.add_argument("--chunk-size", type=float, help="chunk edge, m")
+    parser.add_argument("--radius", type=int, help="neighbourhood radius, chunks")
+    parser.add_argument("--max-range", type=float, help="sensor range, m")
+    parser.add_argument("--distance", type=float, default=2000.0, help="drive length, m")
+    parser.add_argument("--step", type=float, default=2.0, help="metres between drive scans")
+    parser.add_argument("--json", type=Path, help="write every run's figures here")
+    args = parser.parse_args()
+    defaults = {"real": (0.05, 4.0, 4, 15.0), "drive": (0.1, 5.0, 2, 8.0)}[args.workload]
+    for name, value in zip(("resolution", "chunk_size", "radius", "max_range"), defaults):
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.workload == "drive" and args.max_scans is None:
+        args.max_scans = 150
+    warmup()
+    if args.workload == "drive":
+        sim.warmup()
+    scans = real_scans(args.max_scans) if args.workload == "real" else drive_scans(args)
+    print("machine:", json.dumps(machine_info()))
+    print(
+        f"config: {args.workload}, {len(scans)} scans, {args.resolution:g} m voxels, "
+        f"{args.chunk_size:g} m chunks, radius {args.radius}, {args.max_range:g} m range, disk on"
+    )
+    runs = []
+    for figures in iterate_runs(scans, args):
+        runs.append(figures)
+        print("run:", json.dumps({k: round(v, 3) for k, v in figures.items()}))
+    keys = runs[0].keys()
+    med = {k: statistics.median(r[k] for r in runs) for k in keys}
+    print(f"\nmedians over {len(runs)} runs (load average {med['load_1min']:.2f}):")
+    print("| measure | value | target |\n|---|---|---|")
+    print(f"| single map median scan | {med['single_median_ms']:.1f} ms | |")
+    print(f"| rolling median / p95 / p99 / worst scan | {med['median_ms']:.1f} / "
+          f"{med['p95_ms']:.1f} / {med['p99_ms']:.1f} / {med['worst_ms']:.1f} ms | |")  # fmt: skip
+    print(f"| p99 / median | {med['p99_over_median']:.2f} | <= 2 |")
+    print(f"| worst / median | {med['worst_over_median']:.2f} | <= 3 |")
+    print(f"| border-crossing p95 / other p95 | {med['p95_border_over_p95_other']:.2f} | <= 1.2 |")
+    print(f"| rolling / single total time | {med['rolling_over_single']:.2f} | <= 1.1 |")
+    print(f"| rolling integrate / maintenance total | {med['integrate_total_s']:.2f} / "
+          f"{med['maintenance_total_s']:.2f} s | |")  # fmt: skip
+    if args.json:
+        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs}))
+
+
+if __name__ == "__main__":
+    main()

@@ -12,6 +12,8 @@ TOP_LEVEL_KERNELS = [
     "lookup_cells",
     "gather_cells",
     "take_box_ordered",
+    "count_box_cells",
+    "remove_box",
     "set_cells",
     "rebuild_table",
     "ray_walk",
@@ -24,6 +26,7 @@ def scenario() -> tuple[dict[tuple[int, int, int], int], list[bool]]:
     for _ in range(3):
         m.insert_point_cloud(rng.uniform(-4, 4, (40, 3)), (0.1, 0.2, -0.3), 3.0)
     m.grid.take_box(np.array([0, 0, 0]), np.array([6, 6, 6]), remove=True)
+    m.grid.remove_box(np.array([-3, -9, -9]), np.array([-1, 9, 9]))
     m.set_cells([[1, 2, 3], [-9, 0, 40]], [5, -7])
     voxels, values = m.cells()
     cells = {(int(v[0]), int(v[1]), int(v[2])): int(x) for v, x in zip(voxels, values, strict=True)}

@@ -1,0 +1,114 @@
+"""``count_box_cells`` and ``remove_box`` (compiled and ``.py_func``) against a dict model."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.grid import _kernels
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
+
+Voxel = tuple[int, int, int]
+
+# Boxes aligned to blocks, cutting blocks, empty, one voxel, reaching past every cell.
+BOXES = [
+    ((-16, -16, -16), (16, 16, 16)),
+    ((-13, -5, -40), (7, 21, 3)),
+    ((3, 3, 3), (3, 9, 9)),
+    ((0, 0, 0), (1, 1, 1)),
+    ((-200, -200, -200), (200, 200, 200)),
+    ((5, -30, -30), (6, 30, 30)),
+]
+
+
+def filled_grid(seed: int) -> tuple[VoxelGrid, dict[Voxel, int]]:
+    """A grid with a dense cluster and scattered cells around the origin, and its model."""
+    rng = np.random.default_rng(seed)
+    dense = np.stack(np.meshgrid(*[np.arange(-12, 12)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    dense = dense[rng.random(dense.shape[0]) < 0.4]
+    scattered = rng.integers(-60, 60, (3000, 3))
+    voxels = np.unique(np.concatenate([dense, scattered]), axis=0).astype(np.int32)
+    voxels = voxels[rng.permutation(voxels.shape[0])]  # blocks created in random order
+    values = rng.integers(-2_000_000, 2_000_000, voxels.shape[0], dtype=np.int32)
+    grid = VoxelGrid()
+    grid.set_cells(np.ascontiguousarray(voxels), values)
+    model = {(int(a), int(b), int(c)): int(x) for (a, b, c), x in zip(voxels, values, strict=True)}
+    return grid, model
+
+
+def inside(v: Voxel, lo: Voxel, hi: Voxel) -> bool:
+    return all(lo[i] <= v[i] < hi[i] for i in range(3))
+
+
+def grid_cells(grid: VoxelGrid) -> dict[Voxel, int]:
+    voxels, values = grid.cells()
+    return {(int(a), int(b), int(c)): int(x) for (a, b, c), x in zip(voxels, values, strict=True)}
+
+
+def box(lo: Voxel, hi: Voxel) -> tuple[np.ndarray, np.ndarray]:
+    return np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64)
+
+
+def kernel(name: str, compiled: bool) -> Callable[..., Any]:
+    function = getattr(_kernels, name)
+    return function if compiled else function.py_func  # type: ignore[no-any-return]
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["jit", "py_func"])
+def test_count_box_cells_matches_the_model(compiled: bool) -> None:
+    grid, model = filled_grid(3)
+    count = kernel("count_box_cells", compiled)
+    a = grid._arrays
+    for lo, hi in BOXES:
+        expected = sum(inside(v, lo, hi) for v in model)
+        assert count(a.table, a.block_coords, a.mask, *box(lo, hi)) == expected, (lo, hi)
+    assert sum(inside(v, *BOXES[0]) for v in model) > 1000  # the dense case is dense
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["jit", "py_func"])
+def test_remove_box_matches_the_model_and_take_box(compiled: bool) -> None:
+    remove = kernel("remove_box", compiled)
+    for lo, hi in BOXES:
+        grid, model = filled_grid(5)
+        twin, _ = filled_grid(5)
+        removed = remove(*grid.kernel_arrays, *box(lo, hi))
+        expected = {v: x for v, x in model.items() if not inside(v, lo, hi)}
+        assert removed == len(model) - len(expected)
+        assert grid_cells(grid) == expected
+        assert grid.cell_count == len(expected)
+        # Every remaining cell is still found through the hash table, removed ones are not.
+        keys = np.array(list(model), dtype=np.int32)
+        values, exists = grid.lookup(keys)
+        assert exists.tolist() == [v in expected for v in model]
+        assert values[exists].tolist() == [x for v, x in model.items() if v in expected]
+        # The same cells and blocks go as with take_box(remove=True).
+        taken = twin.take_box(*box(lo, hi), remove=True)[0].shape[0]
+        assert taken == removed
+        assert grid_cells(twin) == expected
+        assert twin.block_count == grid.block_count
+
+
+def test_take_box_sizes_its_output_exactly_and_keeps_file_order() -> None:
+    grid, model = filled_grid(7)
+    lo, hi = BOXES[1]
+    voxels, values = grid.take_box(*box(lo, hi), remove=False)
+    expected = {v: x for v, x in model.items() if inside(v, lo, hi)}
+    assert voxels.shape == (len(expected), 3) and values.shape == (len(expected),)
+    got = {(int(a), int(b), int(c)): int(x) for (a, b, c), x in zip(voxels, values, strict=True)}
+    assert got == expected
+    assert _kernels.bonxai_layout(voxels)[2]  # Bonxai file order, as the saver needs
+    assert grid_cells(grid) == model  # a read removes nothing
+
+
+def test_grid_remove_box_ignores_empty_boxes_and_grids() -> None:
+    empty = VoxelGrid()
+    assert empty.remove_box(*box((0, 0, 0), (8, 8, 8))) == 0
+    grid, model = filled_grid(9)
+    assert grid.remove_box(*box((4, 4, 4), (4, 9, 9))) == 0
+    assert grid_cells(grid) == model
+    assert grid.remove_box(*box((-8, -8, -8), (8, 8, 8))) == sum(
+        inside(v, (-8, -8, -8), (8, 8, 8)) for v in model
+    )

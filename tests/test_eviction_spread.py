@@ -1,0 +1,64 @@
+"""Evictions are spread over scans: a count, a time budget, and a window-sized backlog bound."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from rolling_bonxai.grid.bonxai_format import decode_cells
+from rolling_bonxai.rolling_map import RollingOccupancyMap
+from tests.conftest import ring_scan, rolling_params
+
+Cells = dict[tuple[int, int, int], int]
+
+
+def as_dict(voxels: np.ndarray, values: np.ndarray) -> Cells:
+    return {(int(v[0]), int(v[1]), int(v[2])): int(x) for v, x in zip(voxels, values, strict=True)}
+
+
+def jump(rm: RollingOccupancyMap, x: float) -> None:
+    rm.insert_point_cloud(np.zeros((0, 3)), (x, 0.05, 0.05))
+
+
+def test_budget_takes_one_chunk_and_the_saver_gets_its_cells(store_root: Path) -> None:
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        origin = np.array([0.0, 0.05, 0.05])
+        rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+        before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+        jump(rm, 40.0)  # the transition scan deactivates all 27 chunks and takes none
+        assert rm.stats().evicting_chunks == 27 == rm._eviction_backlog_bound()
+        rm._drain_evictions(5, budget_s=0.0)  # an exhausted budget still takes one chunk
+        assert rm.stats().evicting_chunks == 26
+        rm._drain_evictions(5)
+        assert rm.stats().evicting_chunks == 21
+        rm._drain_evictions(21)
+        assert rm.flush(timeout_s=30)
+        store = rm.store
+        assert store is not None
+        for key, cells in before.items():
+            if cells:  # every chunk that held cells reached the disk unchanged
+                decoded = decode_cells(store.read(key, 0))
+                assert as_dict(decoded.voxels, decoded.logodds) == cells, key
+        assert sum(map(len, before.values())) > 300
+
+
+def test_backlog_over_the_window_is_drained_on_the_transition_scan(store_root: Path) -> None:
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        jump(rm, 0.0)
+        jump(rm, 40.0)
+        assert rm.stats().evicting_chunks == 27
+        jump(rm, 80.0)  # 54 waiting, more than the window: the excess goes at once
+        assert rm.stats().evicting_chunks == rm._eviction_backlog_bound() == 27
+        jump(rm, 80.01)  # same chunk: its share of ceil(27 / 8), within the time budget
+        assert 23 <= rm.stats().evicting_chunks <= 26
+
+
+def test_deterministic_mode_takes_the_whole_share(store_root: Path) -> None:
+    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+        jump(rm, 0.0)
+        jump(rm, 40.0)
+        assert rm._eviction_budget_s() == math.inf
+        jump(rm, 40.01)
+        assert rm.stats().evicting_chunks == 27 - math.ceil(27 / 8)

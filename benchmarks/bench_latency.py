@@ -14,12 +14,12 @@ Workloads:
   at 0.1 m voxels, 8 m range, 5 m chunks, radius 2, a scan every 2 m.
 
 Each run inserts every scan into a plain ``OccupancyMap`` and into a
-``RollingOccupancyMap`` (same scans, same process, alternating order between runs), flat out
-(no sensor pacing). Per-scan times are wall times of ``insert_point_cloud``. Reported: the
-median, p95, p99 and worst rolling scan and their ratios to the median, the p95 of scans
-that crossed a chunk border (transitions) against the p95 of the others, and rolling /
-single total time. Figures are medians over the runs; the 1-minute load average is printed
-with each run (the machine is shared).
+``RollingOccupancyMap``, scan by scan (which map goes first alternates every scan, so both
+see the same machine load), flat out (no sensor pacing). Per-scan times are wall times of
+``insert_point_cloud``. Reported: the median, p95, p99 and worst rolling scan and their
+ratios to the median, the p95 of scans that crossed a chunk border (transitions) against
+the p95 of the others, and rolling / single total time. Figures are medians over the runs;
+the 1-minute load average is printed with each run (the machine is shared).
 """
 
 from __future__ import annotations
@@ -73,29 +73,27 @@ def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
     )
 
 
-def run_single(scans: Scans, args: argparse.Namespace, params: RollingParams) -> list[float]:
+def run_side_by_side(
+    scans: Scans, args: argparse.Namespace, params: RollingParams, rolling_first: bool
+) -> tuple[list[float], list[float], list[bool], list[float], list[float]]:
+    """Insert every scan into both maps, one after the other, so both see the same load."""
     single = OccupancyMap(args.resolution, occupancy_options(params))
-    times = []
-    for points, origin in scans:
-        t0 = time.perf_counter()
-        single.insert_point_cloud(points, origin, args.max_range)
-        times.append(time.perf_counter() - t0)
-    return times
-
-
-def run_rolling(
-    scans: Scans, params: RollingParams
-) -> tuple[list[float], list[bool], list[float], list[float]]:
-    times, moved, integrate, maintenance = [], [], [], []
+    single_times, times, moved, integrate, maintenance = [], [], [], [], []
     with RollingOccupancyMap(params) as rolling:
         for points, origin in scans:
-            t0 = time.perf_counter()
-            stats = rolling.insert_point_cloud(points, origin)
-            times.append(time.perf_counter() - t0)
-            moved.append(stats.transition)
-            integrate.append(stats.integrate_s)
-            maintenance.append(stats.maintenance_s)
-    return times, moved, integrate, maintenance
+            for side in ("rolling", "single") if rolling_first else ("single", "rolling"):
+                t0 = time.perf_counter()
+                if side == "single":
+                    single.insert_point_cloud(points, origin, args.max_range)
+                    single_times.append(time.perf_counter() - t0)
+                    continue
+                stats = rolling.insert_point_cloud(points, origin)
+                times.append(time.perf_counter() - t0)
+                moved.append(stats.transition)
+                integrate.append(stats.integrate_s)
+                maintenance.append(stats.maintenance_s)
+            rolling_first = not rolling_first
+    return single_times, times, moved, integrate, maintenance
 
 
 def summarize(
@@ -138,14 +136,9 @@ def iterate_runs(scans: Scans, args: argparse.Namespace) -> Iterator[dict[str, f
         root = Path(tempfile.mkdtemp(prefix="bench-latency-"))
         params = make_params(root, args)
         load = os.getloadavg()[0]
-        if run % 2 == 0:
-            single = run_single(scans, args, params)
-            rolling = run_rolling(scans, params)
-        else:
-            rolling = run_rolling(scans, params)
-            single = run_single(scans, args, params)
+        figures = run_side_by_side(scans, args, params, rolling_first=run % 2 == 1)
         shutil.rmtree(root)
-        yield summarize(single, *rolling) | {"load_1min": load}
+        yield summarize(*figures) | {"load_1min": load}
 
 
 def main() -> None:
@@ -164,7 +157,9 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write every run's figures here")
     args = parser.parse_args()
     defaults = {"real": (0.05, 4.0, 4, 15.0), "drive": (0.1, 5.0, 2, 8.0)}[args.workload]
-    for name, value in zip(("resolution", "chunk_size", "radius", "max_range"), defaults):
+    for name, value in zip(
+        ("resolution", "chunk_size", "radius", "max_range"), defaults, strict=True
+    ):
         if getattr(args, name) is None:
             setattr(args, name, value)
     if args.workload == "drive" and args.max_scans is None:
@@ -196,7 +191,9 @@ def main() -> None:
     print(f"| rolling integrate / maintenance total | {med['integrate_total_s']:.2f} / "
           f"{med['maintenance_total_s']:.2f} s | |")  # fmt: skip
     if args.json:
-        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs}))
+        args.json.write_text(
+            json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs})
+        )
 
 
 if __name__ == "__main__":

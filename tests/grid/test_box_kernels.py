@@ -32,7 +32,7 @@ def filled_grid(seed: int) -> tuple[VoxelGrid, dict[Voxel, int]]:
     scattered = rng.integers(-60, 60, (3000, 3))
     voxels = np.unique(np.concatenate([dense, scattered]), axis=0).astype(np.int32)
     voxels = voxels[rng.permutation(voxels.shape[0])]  # blocks created in random order
-    values = rng.integers(-2_000_000, 2_000_000, voxels.shape[0], dtype=np.int32)
+    values = np.asarray(rng.integers(-2_000_000, 2_000_000, voxels.shape[0]), dtype=np.int32)
     grid = VoxelGrid()
     grid.set_cells(np.ascontiguousarray(voxels), values)
     model = {(int(a), int(b), int(c)): int(x) for (a, b, c), x in zip(voxels, values, strict=True)}

@@ -251,8 +251,8 @@ class VoxelGrid:
         if self.cell_count and np.all(box_hi > box_lo):
             a = self._arrays
             count = int(k.count_box_cells(a.table, a.block_coords, a.mask, box_lo, box_hi))
-        out_voxels = np.empty((count, 3), dtype=np.int32)
-        out_values = np.empty(count, dtype=np.int32)
+        out_voxels = np.zeros((count, 3), dtype=np.int32)
+        out_values = np.zeros(count, dtype=np.int32)
         if count:
             k.take_box_ordered(*self.kernel_arrays, box_lo, box_hi, out_voxels, out_values, remove)
         elif remove:

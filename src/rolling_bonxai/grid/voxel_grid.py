@@ -230,7 +230,7 @@ class VoxelGrid:
         """
         progress = np.zeros(1, dtype=np.int64)
         while not k.set_cells(*self.kernel_arrays, voxels, values, progress):
-            self.grow(max(64, voxels.shape[0] - int(progress[0])))
+            self.grow(max(64, _blocks_spanned(voxels[int(progress[0]) :])))
 
     def take_box(
         self, lo: NDArray[np.int64], hi: NDArray[np.int64], *, remove: bool
@@ -272,6 +272,19 @@ class VoxelGrid:
         if not self.block_count or not np.all(box_hi > box_lo):
             return 0
         return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
+
+
+def _blocks_spanned(voxels: NDArray[np.int32]) -> int:
+    """Most blocks ``voxels`` can fall in: their count, or the blocks of their bounding box.
+
+    A chunk read from disk holds up to ``chunk^3`` cells but only ``(chunk / 8)^3`` blocks;
+    reserving one block per cell would grow the hash table (written in full) for nothing.
+    """
+    if not voxels.shape[0]:
+        return 0
+    blocks = voxels.astype(np.int64) >> 3
+    span = blocks.max(axis=0) - blocks.min(axis=0) + 1
+    return int(min(voxels.shape[0], int(np.prod(span))))
 
 
 def _table_size_for(blocks: int) -> int:

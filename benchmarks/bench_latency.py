@@ -114,6 +114,8 @@ def summarize(
         "rolling_total_s": float(sum(rolling)),
         "rolling_over_single": float(sum(rolling) / sum(single)),
         "single_median_ms": float(1e3 * statistics.median(single)),
+        "single_p99_over_median": float(np.percentile(single, 99) / statistics.median(single)),
+        "single_worst_over_median": float(max(single) / statistics.median(single)),
         "median_ms": median,
         "p95_ms": float(np.percentile(ms, 95)),
         "p99_ms": float(np.percentile(ms, 99)),
@@ -184,8 +186,14 @@ def main() -> None:
     print(f"| single map median scan | {med['single_median_ms']:.1f} ms | |")
     print(f"| rolling median / p95 / p99 / worst scan | {med['median_ms']:.1f} / "
           f"{med['p95_ms']:.1f} / {med['p99_ms']:.1f} / {med['worst_ms']:.1f} ms | |")  # fmt: skip
-    print(f"| p99 / median | {med['p99_over_median']:.2f} | <= 2 |")
-    print(f"| worst / median | {med['worst_over_median']:.2f} | <= 3 |")
+    print(
+        f"| p99 / median (single map) | {med['p99_over_median']:.2f} "
+        f"({med['single_p99_over_median']:.2f}) | <= 2 |"
+    )
+    print(
+        f"| worst / median (single map) | {med['worst_over_median']:.2f} "
+        f"({med['single_worst_over_median']:.2f}) | <= 3 |"
+    )
     print(f"| border-crossing p95 / other p95 | {med['p95_border_over_p95_other']:.2f} | <= 1.2 |")
     print(f"| rolling / single total time | {med['rolling_over_single']:.2f} | <= 1.1 |")
     print(f"| rolling integrate / maintenance total | {med['integrate_total_s']:.2f} / "

@@ -74,3 +74,44 @@ def test_set_cells_interrupted_inside_growth_keeps_grid_sound() -> None:
         assert_sound(grid)
         got, exists = grid.lookup(voxels)
         assert exists.all() and np.array_equal(got, values)
+
+
+def test_prepared_growth_is_used_and_changes_no_cell() -> None:
+    rng = np.random.default_rng(3)
+    voxels = random_voxels(rng, 9000) * 8  # one block per cell
+    values = rng.integers(-3_000_000, 3_000_000, 9000, dtype=np.int32)
+    grid, plain = VoxelGrid(initial_blocks=8192), VoxelGrid(initial_blocks=8192)
+    for g in (grid, plain):
+        g.set_cells(voxels[:7000], values[:7000])
+    grid.prepare_growth()  # 7000 of 8192 blocks in use: the next growth is prepared
+    assert grid._spare is not None
+    spare = grid._spare[0]
+    assert grid.reserved_bytes > plain.reserved_bytes
+    for g in (grid, plain):
+        g.set_cells(voxels[7000:], values[7000:])  # needs the growth
+    assert grid._spare is None and grid._arrays.block_coords is spare.block_coords
+    assert grid._arrays.capacity == plain._arrays.capacity
+    assert_sound(grid)
+    for a, b in zip(grid.cells(), plain.cells(), strict=True):
+        assert np.array_equal(a, b)
+    got, exists = grid.lookup(voxels)
+    assert exists.all() and np.array_equal(got, values)
+
+
+def test_small_or_roomy_grids_prepare_nothing_and_shrinking_drops_the_spare() -> None:
+    rng = np.random.default_rng(4)
+    small = VoxelGrid(initial_blocks=64)
+    small.set_cells(random_voxels(rng, 60), np.ones(60, dtype=np.int32))
+    small.prepare_growth()
+    assert small._spare is None
+    roomy = VoxelGrid(initial_blocks=8192)
+    roomy.set_cells(random_voxels(rng, 1000), np.ones(1000, dtype=np.int32))
+    roomy.prepare_growth()
+    assert roomy._spare is None
+    full = VoxelGrid(initial_blocks=8192)
+    full.set_cells(random_voxels(rng, 7500) * 8, np.ones(7500, dtype=np.int32))
+    full.prepare_growth()
+    assert full._spare is not None
+    full.shrink_to_fit()
+    assert full._spare is None
+    assert_sound(full)

@@ -17,6 +17,7 @@ point of a growth leaves either the old arrays or the new ones, never a mix of s
 
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -32,6 +33,8 @@ thread's touched), two scan stamps and scan-list slots, the block coordinate."""
 
 _INITIAL_BLOCKS = 64
 _GROWTH = 4  # spare capacity stays untouched zero pages, so a large factor is cheap
+_PREPARE_MIN_BLOCKS = 8192  # smaller growths copy a few MB: not worth a background thread
+_PREPARE_AT = 0.75  # share of the capacity in use at which the next growth is prepared
 _Scalar = TypeVar("_Scalar", bound=np.generic)
 
 
@@ -62,7 +65,7 @@ class _GridArrays(NamedTuple):
 class VoxelGrid:
     """Sparse grid of int32 log-odds cells keyed by int32 voxel index."""
 
-    __slots__ = ("_arrays", "_meta")
+    __slots__ = ("_arrays", "_meta", "_spare")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS) -> None:
         capacity = max(8, int(initial_blocks))
@@ -80,6 +83,8 @@ class VoxelGrid:
             shadow_blocks=np.zeros(capacity, dtype=np.int32),
         )
         self._meta = np.zeros(2, dtype=np.int64)
+        # The next growth's arrays, pre-faulted by a background thread (see prepare_growth).
+        self._spare: tuple[_GridArrays, threading.Thread] | None = None
 
     # ----------------------------------------------------------------- size and memory
     @property
@@ -104,8 +109,12 @@ class VoxelGrid:
 
     @property
     def reserved_bytes(self) -> int:
-        """Bytes of all arrays including spare capacity (mostly untouched zero pages)."""
-        return sum(int(a.nbytes) for a in self._arrays)
+        """Bytes of all arrays including spare capacity (mostly untouched zero pages).
+
+        Includes the arrays prepared for the next growth, if any.
+        """
+        spare = sum(int(a.nbytes) for a in self._spare[0][1:]) if self._spare else 0
+        return sum(int(a.nbytes) for a in self._arrays) + spare
 
     @property
     def kernel_arrays(
@@ -157,12 +166,59 @@ class VoxelGrid:
         needed = used + int(extra_blocks)
         grown = old
         if needed > old.capacity:
-            grown = _with_capacity(old, max(needed, old.capacity * _GROWTH), used)
+            capacity = max(needed, old.capacity * _GROWTH)
+            grown = self._take_spare(old, capacity, used) or _with_capacity(old, capacity, used)
         table_size = _table_size_for(needed)
         if table_size > old.table.shape[0]:
             grown = _with_table(grown, max(table_size, 2 * old.table.shape[0]), used)
         if grown is not old:
             self._arrays = grown  # the one commit point
+
+    def prepare_growth(self) -> None:
+        """Get the next growth's arrays ready in the background once 3/4 of the capacity is used.
+
+        A growth copies every used block into new arrays; on a fresh process most of its
+        time is the kernel faulting in the new pages. Here the larger arrays are allocated
+        now and a background thread writes their first ``capacity`` rows (what the copy
+        will fill), so the growth itself copies into resident memory. Memory the growth
+        would have touched is touched earlier; nothing else changes (cells, results).
+        Call it between updates (the single writer); small grids are left alone.
+        """
+        a = self._arrays
+        if (
+            self._spare is not None
+            or a.capacity < _PREPARE_MIN_BLOCKS
+            or self.block_count < _PREPARE_AT * a.capacity
+        ):
+            return
+        capacity = a.capacity * _GROWTH
+        spare = _GridArrays(
+            a.table, *(np.zeros((capacity, *x.shape[1:]), dtype=x.dtype) for x in a[1:])
+        )
+        thread = threading.Thread(
+            target=_prefault, args=(spare, a.capacity), name="voxel-grid-prefault", daemon=True
+        )
+        thread.start()
+        self._spare = (spare, thread)
+
+    def _take_spare(self, old: _GridArrays, capacity: int, used: int) -> _GridArrays | None:
+        """The prepared arrays with ``old``'s used rows copied in, if they are big enough.
+
+        The spare is forgotten first: an exception during the copy discards it whole.
+        """
+        if self._spare is None:
+            return None
+        if self._spare[0].capacity < capacity:
+            self._spare = None  # outgrown before it was needed
+            return None
+        spare, thread = self._spare
+        self._spare = None
+        thread.join()  # usually long done; else it is faulting in the very pages needed now
+        targets: tuple[NDArray[np.generic], ...] = spare[1:]
+        sources: tuple[NDArray[np.generic], ...] = old[1:]
+        for target, source in zip(targets, sources, strict=True):
+            target[:used] = source[:used]
+        return spare._replace(table=old.table)
 
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
@@ -170,6 +226,7 @@ class VoxelGrid:
         Cells are unchanged; the next growth starts again from this size. All-or-nothing,
         like :meth:`grow`.
         """
+        self._spare = None  # a prepared growth is spare capacity too
         old = self._arrays
         used = self.block_count
         shrunk = old
@@ -272,6 +329,13 @@ class VoxelGrid:
         if not self.block_count or not np.all(box_hi > box_lo):
             return 0
         return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
+
+
+def _prefault(arrays: _GridArrays, rows: int) -> None:
+    """Write zeros into the first ``rows`` rows of every per-block array (faults them in)."""
+    per_block: tuple[NDArray[np.generic], ...] = arrays[1:]
+    for array in per_block:
+        array[:rows] = 0
 
 
 def _blocks_spanned(voxels: NDArray[np.int32]) -> int:

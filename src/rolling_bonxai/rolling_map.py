@@ -62,7 +62,7 @@ from rolling_bonxai.chunks import (
     wanted_chunks,
 )
 from rolling_bonxai.config import RollingParams
-from rolling_bonxai.errors import ChunkFormatError
+from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
 from rolling_bonxai.grid.scan import as_points, scan_endpoints
@@ -83,6 +83,8 @@ _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this 
 _EVICTION_SHARE = 0.5  # time for evictions per scan, as a share of the update time
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
+DETERMINISTIC_READ_TIMEOUT_S = 30.0
+"""How long a deterministic (offline) insert retries a chunk whose read fails, seconds."""
 _INT32_VOXEL_REACH = 2.0**31 - 2  # voxel indices (with a margin for rounding) fit int32
 
 
@@ -449,14 +451,28 @@ class RollingOccupancyMap:
     def _wait_for_wanted(self) -> int:
         """Block until every requested load finished and merge them (deterministic mode).
 
-        Read errors are retried after their pause until the chunk loads.
+        Read errors are retried after their pause until the chunk loads, for at most
+        :data:`DETERMINISTIC_READ_TIMEOUT_S`.
+
+        Raises:
+            StorageError: a wanted chunk could not be read for that long. An offline run
+                cannot go on without it: starting it empty would later be saved over the
+                good file.
         """
         merged = 0
         if self._io is None:
             return 0
+        started = time.monotonic()
         while self._pending or any(k in self._wanted for k in self._retry_at):
             self._io.wait_for_loads()
             merged += self._merge_finished_loads(math.inf)
+            failing = sorted(k for k in self._retry_at if k in self._wanted)
+            if failing and time.monotonic() - started > DETERMINISTIC_READ_TIMEOUT_S:
+                raise StorageError(
+                    f"chunks {failing} could not be read for {DETERMINISTIC_READ_TIMEOUT_S:g} s "
+                    "(see the errors logged above); an offline run cannot go on without them: "
+                    "fix the store (permissions, disk) and resume (replay --start)"
+                )
             if self._retry_at:
                 time.sleep(min(_RETRY_S, 0.05))
                 self._retry_failed_loads()

@@ -18,10 +18,9 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import shutil
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -32,11 +31,16 @@ from numpy.typing import NDArray
 from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import MissingExtraError, RollingBonxaiError
 from rolling_bonxai.pipeline.run import (
+    Notify,
+    OnScan,
     OutputSink,
     Recorder,
     RunSummary,
     ScanReport,
+    ShouldStop,
     current_rss_bytes,
+    never_stop,
+    no_notes,
     peak_rss_bytes,
     run_mapping,
 )
@@ -65,21 +69,6 @@ DEMO_MARKER: Final = ".rolling-bonxai-demo"
 """File that marks a folder as a demo output (the demo only ever wipes such folders)."""
 
 _DEMO_FILES: Final = ("summary.json", "map.png", "memory.png", "touched_chunks.txt")
-_KEY_RE: Final = re.compile(r"^(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))_(-?(?:0|[1-9][0-9]*))$")
-_QUARANTINE_DIR: Final = "_quarantine"
-
-Notify = Callable[[str], None]
-OnScan = Callable[["ScanReport"], None]
-ShouldStop = Callable[[], bool]
-
-
-def _ignore(_: str) -> None:
-    return None
-
-
-def _never() -> bool:
-    return False
-
 
 # --------------------------------------------------------------------------------------------
 # results
@@ -260,8 +249,8 @@ def run_demo(
     config: DemoConfig,
     *,
     on_scan: OnScan | None = None,
-    notify: Notify = _ignore,
-    should_stop: ShouldStop = _never,
+    notify: Notify = no_notes,
+    should_stop: ShouldStop = never_stop,
     sinks: Sequence[OutputSink] = (),
 ) -> DemoResult:
     """Fly a simulated lidar through a city with persistence on, then check a revisit.

@@ -17,22 +17,21 @@ from typing import Any, Literal
 
 from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import RollingBonxaiError
-from rolling_bonxai.pipeline.run import OnScan, OutputSink, RunSummary, ShouldStop, run_mapping
+from rolling_bonxai.pipeline.run import (
+    Notify,
+    OnScan,
+    OutputSink,
+    RunSummary,
+    ShouldStop,
+    never_stop,
+    no_notes,
+    run_mapping,
+)
 from rolling_bonxai.pipeline.server import ServerCore, window_reach_m
 
 __all__ = ["ReplayConfig", "ReplayResult", "is_scan_folder", "run_replay", "startup_warnings"]
 
 log = logging.getLogger(__name__)
-
-Notify = Callable[[str], None]
-
-
-def _ignore(_: str) -> None:
-    return None
-
-
-def _never() -> bool:
-    return False
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,8 +107,8 @@ def run_replay(
     config: ReplayConfig,
     *,
     on_scan: OnScan | None = None,
-    notify: Notify = _ignore,
-    should_stop: ShouldStop = _never,
+    notify: Notify = no_notes,
+    should_stop: ShouldStop = never_stop,
     sinks: Sequence[OutputSink] = (),
 ) -> ReplayResult:
     """Map every cloud of a folder or of bags, in order, and close the map.

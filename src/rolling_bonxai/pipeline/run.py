@@ -28,10 +28,15 @@ from rolling_bonxai.types import ChunkKey
 
 __all__ = [
     "BadCloudError",
+    "Notify",
+    "OnScan",
     "OutputSink",
     "RunSummary",
     "ScanReport",
+    "ShouldStop",
     "current_rss_bytes",
+    "never_stop",
+    "no_notes",
     "peak_rss_bytes",
     "run_mapping",
 ]
@@ -60,11 +65,12 @@ class OutputSink(Protocol):
         ...
 
 
-def _ignore(_: str) -> None:
-    return None
+def no_notes(_: str) -> None:
+    """The default ``notify``: drop the message."""
 
 
-def _never() -> bool:
+def never_stop() -> bool:
+    """The default ``should_stop``: never."""
     return False
 
 
@@ -271,8 +277,8 @@ def run_mapping(
     total_distance_m: float | None = None,
     on_scan: OnScan | None = None,
     on_cloud: OnCloud | None = None,
-    notify: Notify = _ignore,
-    should_stop: ShouldStop = _never,
+    notify: Notify = no_notes,
+    should_stop: ShouldStop = never_stop,
 ) -> tuple[RunSummary, Recorder]:
     """Feed every item of ``source`` to ``core``, then close the core (saving every chunk).
 

@@ -16,8 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Final, Literal
 
@@ -105,13 +104,6 @@ class _Timers:
     markers_ns: int | None = None
 
 
-@dataclass(slots=True)
-class _Trajectory:
-    positions: deque[tuple[float, float, float]] = field(
-        default_factory=lambda: deque(maxlen=_TRAJECTORY_LENGTH)
-    )
-
-
 class ServerCore:
     """Map clouds and produce the node's outputs.
 
@@ -120,7 +112,6 @@ class ServerCore:
         deterministic: Wait for the wanted chunks before each insert, so offline runs give
             the same map on any machine speed. Live mapping leaves it off (never waits).
         tf: The TF buffer to look poses up in (a new one by default).
-        map_factory: Builds the rolling map (tests inject clocks through it).
     """
 
     def __init__(
@@ -129,14 +120,13 @@ class ServerCore:
         *,
         deterministic: bool = False,
         tf: TfBuffer | None = None,
-        map_factory: Callable[..., RollingOccupancyMap] = RollingOccupancyMap,
     ) -> None:
         self._params = params
         self._tf = tf
-        self._map = map_factory(params, deterministic=deterministic)
+        self._map = RollingOccupancyMap(params, deterministic=deterministic)
         self._counters = ServerCounters()
         self._timers = _Timers()
-        self._trajectory = _Trajectory()
+        self._trajectory: deque[tuple[float, float, float]] = deque(maxlen=_TRAJECTORY_LENGTH)
         self._last_pose: NDArray[np.float64] | None = None
 
     # ------------------------------------------------------------------ context
@@ -192,7 +182,7 @@ class ServerCore:
 
     def trajectory(self) -> NDArray[np.float64]:
         """(K, 3) float64 sensor positions of the mapped clouds (the latest 100k), metres."""
-        positions = self._trajectory.positions.copy()  # one atomic copy: safe from any thread
+        positions = self._trajectory.copy()  # one atomic copy: safe from any thread
         if not positions:
             return np.zeros((0, 3), dtype=np.float64)
         return np.asarray(positions, dtype=np.float64)
@@ -253,7 +243,7 @@ class ServerCore:
         counters.points_outside_z += update.points_outside_z
         counters.points_dropped += update.dropped_points
         self._last_pose = pose
-        self._trajectory.positions.append((float(origin[0]), float(origin[1]), float(origin[2])))
+        self._trajectory.append((float(origin[0]), float(origin[1]), float(origin[2])))
         return CloudResult("mapped", update=update, map_from_sensor=pose)
 
     def _lookup(self, cloud_frame: str, stamp_ns: int) -> NDArray[np.float64] | str:

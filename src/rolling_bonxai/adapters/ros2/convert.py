@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any, Final
 
 from rolling_bonxai.adapters.ros2 import idl
+from rolling_bonxai.adapters.ros_interfaces import CHUNK_MARKER_NS
 from rolling_bonxai.pipeline.outputs import (
     ChunkMarkersOut,
     ChunkStatsOut,
@@ -30,8 +31,6 @@ __all__ = [
     "time_msg",
 ]
 
-CHUNK_MARKER_NS: Final = "chunks"
-"""Marker namespace of the chunk cubes (the bag recorder's)."""
 _CUBE: Final = 1
 _ADD: Final = 0
 _DELETEALL: Final = 3

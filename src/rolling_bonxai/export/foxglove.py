@@ -54,9 +54,11 @@ from rolling_bonxai.pipeline.outputs import (
     QuickStatsOut,
     RollingStateOut,
 )
+from rolling_bonxai.pipeline.server import timer_fired
 
 if TYPE_CHECKING:
     from rolling_bonxai.pipeline.server import ServerCore
+
 
 __all__ = [
     "JSON_TOPICS",
@@ -228,10 +230,6 @@ class _Latch:
         return None
 
 
-def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
-    return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
-
-
 class LiveView:
     """Publish a server core's map to Foxglove live (WebSocket) and/or into an MCAP file.
 
@@ -371,10 +369,10 @@ class LiveView:
         self._bucket.earn(core.counters.insert_s)
         self._stats.updates += 1
         self._track_path(core)
-        if _fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):
+        if timer_fired(self._pose_ns, now_ns, round(1e9 / self._rates.pose_hz)):
             self._pose_ns = now_ns
             self._publish_pose(core, now_ns, force=False)
-        if _fired(self._map_ns, now_ns, round(1e9 / self._rates.map_hz)):
+        if timer_fired(self._map_ns, now_ns, round(1e9 / self._rates.map_hz)):
             self._map_ns = now_ns
             self._publish_map(core, now_ns, force=False)
         spent = time.perf_counter() - started

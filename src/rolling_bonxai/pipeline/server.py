@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from rolling_bonxai.adapters.pointcloud2 import PointCloud2
     from rolling_bonxai.adapters.tf import TfBuffer
 
-__all__ = ["CloudResult", "ServerCore", "ServerCounters", "window_reach_m"]
+__all__ = ["CloudResult", "ServerCore", "ServerCounters", "timer_fired", "window_reach_m"]
 
 log = logging.getLogger(__name__)
 
@@ -269,12 +269,12 @@ class ServerCore:
         stats = self._params.stats
         if stats.enable_stats:
             period_ns = round(1e9 / stats.publish_rate)
-            if _fired(self._timers.stats_ns, now_ns, period_ns):
+            if timer_fired(self._timers.stats_ns, now_ns, period_ns):
                 self._timers.stats_ns = now_ns
                 due.extend([self.chunk_stats(now_ns), self.quick_stats(now_ns)])
                 if stats.publish_occupied_voxels:
                     due.append(self.occupied_voxels(now_ns))
-        if _fired(self._timers.markers_ns, now_ns, MARKER_PERIOD_NS):
+        if timer_fired(self._timers.markers_ns, now_ns, MARKER_PERIOD_NS):
             self._timers.markers_ns = now_ns
             due.extend([self.chunk_markers(now_ns), self.rolling_state(now_ns)])
         return due
@@ -353,7 +353,12 @@ class ServerCore:
         return True, message
 
 
-def _fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
+def timer_fired(last_ns: int | None, now_ns: int, period_ns: int) -> bool:
+    """Whether a timer last fired at ``last_ns`` fires at ``now_ns`` (ns on one clock).
+
+    It fires the first time, once ``period_ns`` has passed, and when the clock went back
+    (a bag replayed again, a reset simulation clock).
+    """
     return last_ns is None or now_ns - last_ns >= period_ns or now_ns < last_ns
 
 

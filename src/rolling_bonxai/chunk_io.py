@@ -93,7 +93,7 @@ MAX_RETRY_PAUSE_S = 30.0
 # ---------------------------------------------------------------------------------------------
 
 
-_WORKER_NICENESS = 5
+_WORKER_NICENESS = 19
 
 
 def _yield_to_mapping_thread() -> None:

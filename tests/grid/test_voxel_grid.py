@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -76,42 +78,72 @@ def test_set_cells_interrupted_inside_growth_keeps_grid_sound() -> None:
         assert exists.all() and np.array_equal(got, values)
 
 
-def test_prepared_growth_is_used_and_changes_no_cell() -> None:
+def test_large_grids_grow_inside_one_reservation_without_copying() -> None:
     rng = np.random.default_rng(3)
-    voxels = random_voxels(rng, 9000) * 8  # one block per cell
-    values = rng.integers(-3_000_000, 3_000_000, 9000, dtype=np.int32)
-    grid, plain = VoxelGrid(initial_blocks=8192), VoxelGrid(initial_blocks=8192)
-    for g in (grid, plain):
-        g.set_cells(voxels[:7000], values[:7000])
-    grid.prepare_growth()  # 7000 of 8192 blocks in use: the next growth is prepared
-    assert grid._spare is not None
-    spare = grid._spare[0]
-    assert grid.reserved_bytes > plain.reserved_bytes
-    for g in (grid, plain):
-        g.set_cells(voxels[7000:], values[7000:])  # needs the growth
-    assert grid._spare is None and grid._arrays.block_coords is spare.block_coords
-    assert grid._arrays.capacity == plain._arrays.capacity
+    voxels = random_voxels(rng, 40_000) * 8  # one block per cell
+    values = rng.integers(-3_000_000, 3_000_000, 40_000, dtype=np.int32)
+    grid, small = VoxelGrid(initial_blocks=8), VoxelGrid(initial_blocks=8)
+    small.set_cells(voxels[:500], values[:500])
+    assert small._storage.room is None  # a few blocks: plain arrays, no reservation
+    grid.set_cells(voxels[:9000], values[:9000])  # past 8192 blocks: moved into a reservation
+    room = grid._storage.room
+    assert room is not None and room[0].shape[0] >= 9000
+    capacity = grid._arrays.capacity
+    logodds = grid._arrays.logodds
+    grid.set_cells(voxels[9000:], values[9000:])  # grows again, inside the same reservation
+    assert grid._storage.room is room and grid._arrays.capacity > capacity
+    assert np.shares_memory(grid._arrays.logodds, logodds)  # a longer view, nothing copied
     assert_sound(grid)
-    for a, b in zip(grid.cells(), plain.cells(), strict=True):
-        assert np.array_equal(a, b)
     got, exists = grid.lookup(voxels)
     assert exists.all() and np.array_equal(got, values)
 
 
-def test_small_or_roomy_grids_prepare_nothing_and_shrinking_drops_the_spare() -> None:
+def test_shrinking_a_reserved_grid_gives_pages_back_and_keeps_cells() -> None:
     rng = np.random.default_rng(4)
-    small = VoxelGrid(initial_blocks=64)
-    small.set_cells(random_voxels(rng, 60), np.ones(60, dtype=np.int32))
-    small.prepare_growth()
-    assert small._spare is None
-    roomy = VoxelGrid(initial_blocks=8192)
-    roomy.set_cells(random_voxels(rng, 1000), np.ones(1000, dtype=np.int32))
-    roomy.prepare_growth()
-    assert roomy._spare is None
-    full = VoxelGrid(initial_blocks=8192)
-    full.set_cells(random_voxels(rng, 7500) * 8, np.ones(7500, dtype=np.int32))
-    full.prepare_growth()
-    assert full._spare is not None
-    full.shrink_to_fit()
-    assert full._spare is None
-    assert_sound(full)
+    voxels = random_voxels(rng, 12_000) * 8
+    values = rng.integers(1, 3_000_000, 12_000, dtype=np.int32)
+    grid = VoxelGrid(initial_blocks=8)
+    grid.set_cells(voxels, values)
+    room = grid._storage.room
+    assert room is not None
+    kept = voxels[:, 0] < 0
+    grid.remove_box(np.array([0, -800, -800]), np.array([800, 800, 800]))
+    used = grid.block_count
+    assert used == int(kept.sum())
+    assert np.any(room[1][used:12_000])  # removed blocks leave stale rows past the used ones
+    before = grid.reserved_bytes
+    grid.shrink_to_fit()
+    assert grid.reserved_bytes < before and grid._arrays.capacity == used
+    page_rows = -(-4096 // room[1][0].nbytes)  # the partly used page stays
+    assert not np.any(room[1][used + page_rows : 12_000])  # released: reads as zeros again
+    assert_sound(grid)
+    got, exists = grid.lookup(voxels[kept])
+    assert exists.all() and np.array_equal(got, values[kept])
+    grid.set_cells(voxels[~kept], values[~kept])  # and it grows back into the same room
+    assert grid._storage.room is room
+    got, exists = grid.lookup(voxels)
+    assert exists.all() and np.array_equal(got, values)
+
+
+def test_a_refused_reservation_falls_back_to_copying() -> None:
+    """Under a real address-space limit (``RLIMIT_AS``) the reservation is refused."""
+    code = """
+import resource, numpy as np
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
+from rolling_bonxai.grid._reserve import reserve
+resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))
+assert reserve(1 << 24, (512,), np.int32) is None  # 32 GiB of address space: refused
+rng = np.random.default_rng(5)
+flat = rng.choice(200**3, size=20_000, replace=False)
+voxels = (np.stack([flat // 40_000, (flat // 200) % 200, flat % 200], 1) * 8).astype(np.int32)
+grid = VoxelGrid(initial_blocks=8)
+grid.set_cells(voxels, np.arange(20_000, dtype=np.int32))
+assert grid._storage.room is None and grid._arrays.capacity >= 20_000
+got, exists = grid.lookup(voxels)
+assert exists.all() and np.array_equal(got, np.arange(20_000))
+print("ok")
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr

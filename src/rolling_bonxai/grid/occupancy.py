@@ -157,7 +157,6 @@ class OccupancyMap:
         scan = scan_endpoints(points, origin, max_range, self._inv_resolution)
         self._scan_id += 1
         self.last_result = apply_scan(self._grid, scan, self._scan_id, self._options, chunk_filter)
-        self._grid.prepare_growth()
         self._hit_points_added += scan.n_hits
         self._miss_points_added += scan.n_misses
         self._dropped_nonfinite += scan.n_nonfinite
@@ -205,7 +204,6 @@ class OccupancyMap:
         if values.shape[0] != vox.shape[0]:
             raise ValueError(f"{vox.shape[0]} voxels but {values.shape[0]} log-odds values")
         self._grid.set_cells(vox, values)
-        self._grid.prepare_growth()
 
     # -------------------------------------------------------------------- stats
     def stats(self, full: bool = False) -> OccupancyStats:

@@ -8,22 +8,25 @@ slot with the block's bookkeeping.
 The kernels are in ``_kernels.py``; this class owns the arrays, grows them and checks the
 arguments once.
 
-Growth allocates with ``np.zeros`` and copies only the used rows, so the spare capacity of
-large arrays stays as untouched zero pages (not resident) until blocks are created. It builds
-every new array first and swaps them in with one attribute assignment of a
-``_GridArrays`` tuple, so an exception (a ``KeyboardInterrupt``, ``MemoryError``) at any
-point of a growth leaves either the old arrays or the new ones, never a mix of sizes.
+Small grids grow by copying into arrays four times larger. Once a grid needs
+``_RESERVE_MIN_BLOCKS`` blocks its per-block arrays move, with one last copy, into reserved
+virtual memory (``_reserve.py``) big enough for a map that fills half the RAM; from then on
+a growth is a longer view of the same memory: nothing is copied and only rows that are
+written become resident. Every growth builds its new arrays first and swaps them in with
+one attribute assignment of a ``_Storage`` tuple, so an exception (a ``KeyboardInterrupt``,
+``MemoryError``) at any point of a growth leaves either the old arrays or the new ones,
+never a mix of sizes.
 """
 
 from __future__ import annotations
 
-import threading
 from typing import NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid._reserve import physical_memory_bytes, release_rows, reserve
 
 __all__ = ["BLOCK_BYTES", "VoxelGrid"]
 
@@ -33,8 +36,8 @@ thread's touched), two scan stamps and scan-list slots, the block coordinate."""
 
 _INITIAL_BLOCKS = 64
 _GROWTH = 4  # spare capacity stays untouched zero pages, so a large factor is cheap
-_PREPARE_MIN_BLOCKS = 8192  # smaller growths copy a few MB: not worth a background thread
-_PREPARE_AT = 0.75  # share of the capacity in use at which the next growth is prepared
+_RESERVE_MIN_BLOCKS = 8192  # below this a growth copies a few MB: no reservation needed
+_RESERVE_MAX_BYTES = 16 << 30  # a reservation covers min(RAM / 2, this) of blocks
 _Scalar = TypeVar("_Scalar", bound=np.generic)
 
 
@@ -62,14 +65,26 @@ class _GridArrays(NamedTuple):
         return int(self.block_coords.shape[0])
 
 
+class _Storage(NamedTuple):
+    """The arrays the kernels see, and the reservations their per-block arrays are views of.
+
+    ``room`` is None while the per-block arrays own their memory (small grids); otherwise it
+    holds one reserved array per per-block array, in ``_GridArrays`` order without the
+    table, and each per-block array is the leading ``capacity`` rows of its reservation.
+    """
+
+    arrays: _GridArrays
+    room: tuple[NDArray[np.generic], ...] | None
+
+
 class VoxelGrid:
     """Sparse grid of int32 log-odds cells keyed by int32 voxel index."""
 
-    __slots__ = ("_arrays", "_meta", "_spare")
+    __slots__ = ("_meta", "_storage")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS) -> None:
         capacity = max(8, int(initial_blocks))
-        self._arrays = _GridArrays(
+        arrays = _GridArrays(
             table=np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32),
             block_coords=np.zeros((capacity, 3), dtype=np.int32),
             logodds=np.zeros((capacity, k.LEAF_CELLS), dtype=np.int32),
@@ -82,9 +97,12 @@ class VoxelGrid:
             shadow_scan=np.zeros(capacity, dtype=np.int64),
             shadow_blocks=np.zeros(capacity, dtype=np.int32),
         )
+        self._storage = _Storage(arrays, None)
         self._meta = np.zeros(2, dtype=np.int64)
-        # The next growth's arrays, pre-faulted by a background thread (see prepare_growth).
-        self._spare: tuple[_GridArrays, threading.Thread] | None = None
+
+    @property
+    def _arrays(self) -> _GridArrays:
+        return self._storage.arrays
 
     # ----------------------------------------------------------------- size and memory
     @property
@@ -111,10 +129,10 @@ class VoxelGrid:
     def reserved_bytes(self) -> int:
         """Bytes of all arrays including spare capacity (mostly untouched zero pages).
 
-        Includes the arrays prepared for the next growth, if any.
+        Counts the capacity the grid may write without growing, not the rest of a
+        reservation (address space only).
         """
-        spare = sum(int(a.nbytes) for a in self._spare[0][1:]) if self._spare else 0
-        return sum(int(a.nbytes) for a in self._arrays) + spare
+        return sum(int(a.nbytes) for a in self._arrays)
 
     @property
     def kernel_arrays(
@@ -161,81 +179,37 @@ class VoxelGrid:
 
         All-or-nothing: the new arrays are built aside and swapped in with one assignment.
         """
-        old = self._arrays
+        old = self._storage
         used = self.block_count
         needed = used + int(extra_blocks)
         grown = old
-        if needed > old.capacity:
-            capacity = max(needed, old.capacity * _GROWTH)
-            grown = self._take_spare(old, capacity, used) or _with_capacity(old, capacity, used)
+        if needed > old.arrays.capacity:
+            grown = _with_capacity(old, max(needed, old.arrays.capacity * _GROWTH), used)
         table_size = _table_size_for(needed)
-        if table_size > old.table.shape[0]:
-            grown = _with_table(grown, max(table_size, 2 * old.table.shape[0]), used)
+        if table_size > old.arrays.table.shape[0]:
+            table_size = max(table_size, 2 * old.arrays.table.shape[0])
+            grown = grown._replace(arrays=_with_table(grown.arrays, table_size, used))
         if grown is not old:
-            self._arrays = grown  # the one commit point
-
-    def prepare_growth(self) -> None:
-        """Get the next growth's arrays ready in the background once 3/4 of the capacity is used.
-
-        A growth copies every used block into new arrays; on a fresh process most of its
-        time is the kernel faulting in the new pages. Here the larger arrays are allocated
-        now and a background thread writes their first ``capacity`` rows (what the copy
-        will fill), so the growth itself copies into resident memory. Memory the growth
-        would have touched is touched earlier; nothing else changes (cells, results).
-        Call it between updates (the single writer); small grids are left alone.
-        """
-        a = self._arrays
-        if (
-            self._spare is not None
-            or a.capacity < _PREPARE_MIN_BLOCKS
-            or self.block_count < _PREPARE_AT * a.capacity
-        ):
-            return
-        capacity = a.capacity * _GROWTH
-        spare = _GridArrays(
-            a.table, *(np.zeros((capacity, *x.shape[1:]), dtype=x.dtype) for x in a[1:])
-        )
-        thread = threading.Thread(
-            target=_prefault, args=(spare, a.capacity), name="voxel-grid-prefault", daemon=True
-        )
-        thread.start()
-        self._spare = (spare, thread)
-
-    def _take_spare(self, old: _GridArrays, capacity: int, used: int) -> _GridArrays | None:
-        """The prepared arrays with ``old``'s used rows copied in, if they are big enough.
-
-        The spare is forgotten first: an exception during the copy discards it whole.
-        """
-        if self._spare is None:
-            return None
-        if self._spare[0].capacity < capacity:
-            self._spare = None  # outgrown before it was needed
-            return None
-        spare, thread = self._spare
-        self._spare = None
-        thread.join()  # usually long done; else it is faulting in the very pages needed now
-        targets: tuple[NDArray[np.generic], ...] = spare[1:]
-        sources: tuple[NDArray[np.generic], ...] = old[1:]
-        for target, source in zip(targets, sources, strict=True):
-            target[:used] = source[:used]
-        return spare._replace(table=old.table)
+            self._storage = grown  # the one commit point
 
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
-        Cells are unchanged; the next growth starts again from this size. All-or-nothing,
-        like :meth:`grow`.
+        Cells are unchanged; the next growth starts again from this size. The pages of a
+        reservation past the used blocks go back to the system. All-or-nothing, like
+        :meth:`grow`.
         """
-        self._spare = None  # a prepared growth is spare capacity too
-        old = self._arrays
+        old = self._storage
         used = self.block_count
         shrunk = old
-        if max(8, used) < old.capacity:
+        if max(8, used) < old.arrays.capacity:
             shrunk = _with_capacity(old, max(8, used), used)
-        if _table_size_for(used) < old.table.shape[0]:
-            shrunk = _with_table(shrunk, _table_size_for(used), used)
+        if _table_size_for(used) < old.arrays.table.shape[0]:
+            shrunk = shrunk._replace(arrays=_with_table(shrunk.arrays, _table_size_for(used), used))
         if shrunk is not old:
-            self._arrays = shrunk  # the one commit point
+            self._storage = shrunk  # the one commit point
+        for reservation in shrunk.room or ():
+            release_rows(reservation, used)
 
     # ---------------------------------------------------------------------- reading
     def lookup(self, voxels: NDArray[np.int32]) -> tuple[NDArray[np.int32], NDArray[np.bool_]]:
@@ -331,13 +305,6 @@ class VoxelGrid:
         return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
 
 
-def _prefault(arrays: _GridArrays, rows: int) -> None:
-    """Write zeros into the first ``rows`` rows of every per-block array (faults them in)."""
-    per_block: tuple[NDArray[np.generic], ...] = arrays[1:]
-    for array in per_block:
-        array[:rows] = 0
-
-
 def _blocks_spanned(voxels: NDArray[np.int32]) -> int:
     """Most blocks ``voxels`` can fall in: their count, or the blocks of their bounding box.
 
@@ -358,21 +325,36 @@ def _table_size_for(blocks: int) -> int:
     return size
 
 
-def _with_capacity(old: _GridArrays, capacity: int, used: int) -> _GridArrays:
-    """``old`` with every per-block array resized to ``capacity`` rows (the table kept)."""
-    return _GridArrays(
-        old.table,
-        _regrow(old.block_coords, capacity, used),
-        _regrow(old.logodds, capacity, used),
-        _regrow(old.mask, capacity, used),
-        _regrow(old.touched, capacity, used),
-        _regrow(old.touched_scan, capacity, used),
-        _regrow(old.endpoint_mask, capacity, used),
-        _regrow(old.scan_blocks, capacity, used),
-        _regrow(old.shadow, capacity, used),
-        _regrow(old.shadow_scan, capacity, used),
-        _regrow(old.shadow_blocks, capacity, used),
-    )
+def _with_capacity(old: _Storage, capacity: int, used: int) -> _Storage:
+    """``old`` with every per-block array resized to ``capacity`` rows (the table kept).
+
+    Inside a reservation this is a longer or shorter view, nothing copied. Otherwise the
+    used rows are copied, into a new reservation once the grid is large enough (into plain
+    arrays where none can be made).
+    """
+    per_block: tuple[NDArray[np.generic], ...] = old.arrays[1:]
+    room = old.room
+    if room is None or room[0].shape[0] < capacity:
+        room = _reserve_like(per_block, capacity) if capacity >= _RESERVE_MIN_BLOCKS else None
+        if room is None:
+            return _Storage(
+                _GridArrays._make(
+                    (old.arrays.table, *(_regrow(a, capacity, used) for a in per_block))
+                ),
+                None,
+            )
+        for target, source in zip(room, per_block, strict=True):
+            target[:used] = source[:used]
+    return _Storage(_GridArrays._make((old.arrays.table, *(r[:capacity] for r in room))), room)
+
+
+def _reserve_like(
+    arrays: tuple[NDArray[np.generic], ...], capacity: int
+) -> tuple[NDArray[np.generic], ...] | None:
+    """One reservation per array, of at least ``capacity`` rows; None if one is refused."""
+    rows = max(capacity, min(physical_memory_bytes() // 2, _RESERVE_MAX_BYTES) // BLOCK_BYTES)
+    room = tuple(reserve(rows, a.shape[1:], a.dtype) for a in arrays)
+    return None if any(r is None for r in room) else room  # type: ignore[return-value]
 
 
 def _with_table(arrays: _GridArrays, table_size: int, used: int) -> _GridArrays:

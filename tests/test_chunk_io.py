@@ -23,6 +23,7 @@ from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
 from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
 from rolling_bonxai.types import ChunkKey
 from tests.conftest import mounted_tmpfs, run_command
@@ -182,6 +183,34 @@ def test_round_trip_bit_identical(make_io: Callable[..., ChunkIO], tmp_path: Pat
     s = reader.stats()
     assert (s.loads_requested, s.loads_completed, s.loads_failed) == (5, 5, 0)
     assert s.loads_from_memory == 0 and s.pending_loads == 0 and s.bytes_read > 0
+
+
+def test_block_copies_save_the_same_file_and_become_cells_once(
+    make_io: Callable[..., ChunkIO],
+) -> None:
+    """An eviction's block copies (``ChunkCells.from_blocks``) write byte for byte the file
+    of the same cells given eagerly; their cells are worked out once, on first use."""
+    rng = np.random.default_rng(12)
+    key: Key = (1, -2, 0)
+    eager = random_cells(rng, key, 2500)
+    grid = VoxelGrid()
+    grid.set_cells(eager.voxels, eager.logodds)
+    lo, hi = CS.chunk_voxel_bounds(key)
+    lazy = ChunkCells.from_blocks(grid.copy_box(lo, hi), lo, hi)
+    assert len(lazy) == 2500 and lazy.nbytes == grid.copy_box(lo, hi).nbytes  # not cells yet
+    io = make_io()
+    io.submit_save(key, lazy)
+    assert io.flush(timeout_s=WAIT_S)
+    lazy_file = _file_store(io).read(key, 0)
+    io.submit_save(key, eager)
+    assert io.flush(timeout_s=WAIT_S)
+    assert _file_store(io).read(key, 0) == lazy_file
+    assert lazy.nbytes == lazy.voxels.nbytes + lazy.logodds.nbytes  # the saver made the cells
+    assert lazy.voxels is lazy.voxels and not lazy.voxels.flags.writeable
+    assert_same(lazy, eager)
+    wrong = ChunkCells.from_blocks(grid.copy_box(lo - 1, hi), lo - 1, hi)
+    with pytest.raises(ValueError, match=r"reach outside chunk \(1, -2, 0\)"):
+        io.submit_save(key, wrong)
 
 
 def test_missing_file_is_empty_result(make_io: Callable[..., ChunkIO]) -> None:

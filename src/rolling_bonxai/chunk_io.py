@@ -64,6 +64,7 @@ from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_ke
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.grid.voxel_grid import BoxBlocks
 from rolling_bonxai.storage.base import ChunkStore
 from rolling_bonxai.types import ChunkKey
 
@@ -107,6 +108,21 @@ def _yield_to_mapping_thread() -> None:
         log.debug("could not lower the priority of I/O worker threads")
 
 
+def _check_box_inside(
+    key: ChunkKey,
+    box: tuple[NDArray[np.int64], NDArray[np.int64]],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+) -> None:
+    """Refuse block copies taken from a box that reaches outside the chunk ``key``."""
+    if not (np.all(box[0] >= lo) and np.all(box[1] <= hi)):
+        raise ValueError(
+            f"cells copied from the voxel box {tuple(int(v) for v in box[0])}.."
+            f"{tuple(int(v) for v in box[1])} reach outside chunk {key} (voxel bounds "
+            f"{tuple(int(v) for v in lo)}..{tuple(int(v) for v in hi)})"
+        )
+
+
 def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
     arr = np.asarray(values)
     if arr.size == 0:
@@ -127,7 +143,6 @@ def _frozen_int32(name: str, values: ArrayLike, ndim: int) -> NDArray[np.int32]:
     return out
 
 
-@dataclass(frozen=True, eq=False, slots=True)
 class ChunkCells:
     """The cells of one chunk, as saved to or loaded from disk.
 
@@ -135,6 +150,10 @@ class ChunkCells:
     array that owns its memory, which it freezes in place (no copy on the eviction path; the
     caller must not write through views it made earlier). A snapshot handed to
     :meth:`ChunkIO.submit_save` therefore cannot change afterwards.
+
+    :meth:`from_blocks` builds one from block copies instead (what an eviction hands over):
+    the cells are then worked out on first use, on whichever thread needs them first (the
+    saver, usually), once.
 
     Attributes:
         voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
@@ -145,31 +164,80 @@ class ChunkCells:
             differ.
     """
 
-    voxels: NDArray[np.int32]
-    logodds: NDArray[np.int32]
+    __slots__ = ("_blocks", "_box", "_count", "_lock", "_logodds", "_voxels")
 
-    def __post_init__(self) -> None:
-        vox = _frozen_int32("voxels", self.voxels, 2)
-        lo = _frozen_int32("logodds", self.logodds, 1)
+    def __init__(self, voxels: ArrayLike, logodds: ArrayLike) -> None:
+        vox = _frozen_int32("voxels", voxels, 2)
+        lo = _frozen_int32("logodds", logodds, 1)
         if vox.shape[0] != lo.shape[0]:
             raise ValueError(
                 f"voxels and logodds differ in length: {vox.shape[0]} != {lo.shape[0]}"
             )
-        object.__setattr__(self, "voxels", vox)
-        object.__setattr__(self, "logodds", lo)
+        self._voxels: NDArray[np.int32] | None = vox
+        self._logodds: NDArray[np.int32] | None = lo
+        self._blocks: BoxBlocks | None = None
+        self._box: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
+        self._count = int(lo.shape[0])
+        self._lock: threading.Lock | None = None
+
+    @classmethod
+    def from_blocks(
+        cls, blocks: BoxBlocks, lo: NDArray[np.int64], hi: NDArray[np.int64]
+    ) -> ChunkCells:
+        """The cells of ``blocks``, copied from the voxel box [lo, hi) (computed lazily)."""
+        cells = cls.__new__(cls)
+        cells._voxels = cells._logodds = None
+        cells._blocks = blocks
+        cells._box = (np.asarray(lo, dtype=np.int64).copy(), np.asarray(hi, dtype=np.int64).copy())
+        cells._count = blocks.cell_count
+        cells._lock = threading.Lock()
+        return cells
 
     @classmethod
     def empty(cls) -> ChunkCells:
         """A chunk without cells."""
         return cls(np.zeros((0, 3), dtype=np.int32), np.zeros(0, dtype=np.int32))
 
+    @property
+    def voxels(self) -> NDArray[np.int32]:
+        """(K, 3) int32 global voxel indices."""
+        return self._materialized()[0]
+
+    @property
+    def logodds(self) -> NDArray[np.int32]:
+        """(K,) int32 log-odds, aligned with ``voxels``."""
+        return self._materialized()[1]
+
+    @property
+    def box(self) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+        """The voxel box the cells were copied from (``from_blocks``), else None."""
+        return self._box
+
     def __len__(self) -> int:
-        return int(self.logodds.shape[0])
+        return self._count
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the two arrays."""
-        return int(self.voxels.nbytes + self.logodds.nbytes)
+        """Bytes held: the two arrays, or the block copies not yet turned into cells."""
+        voxels, logodds, blocks = self._voxels, self._logodds, self._blocks
+        if voxels is not None and logodds is not None:
+            return int(voxels.nbytes + logodds.nbytes)
+        return blocks.nbytes if blocks is not None else 0
+
+    def _materialized(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        voxels, logodds = self._voxels, self._logodds
+        if voxels is not None and logodds is not None:
+            return voxels, logodds
+        assert self._lock is not None
+        with self._lock:  # a saver and a loader may both ask first
+            if self._voxels is None or self._logodds is None:
+                assert self._blocks is not None
+                vox, values = self._blocks.cells()
+                vox.flags.writeable = False
+                values.flags.writeable = False
+                self._voxels, self._logodds = vox, values
+                self._blocks = None  # the cells replace the copies
+            return self._voxels, self._logodds
 
 
 @dataclass(frozen=True, slots=True)
@@ -648,7 +716,9 @@ class ChunkIO:
             raise ValueError(f"cells must be a ChunkCells, got {type(cells).__name__}")
         if len(cells):
             lo, hi = self._cs.chunk_voxel_bounds(key)
-            if _kernels.count_outside_box(cells.voxels, lo, hi):
+            if cells.box is not None:
+                _check_box_inside(key, cells.box, lo, hi)
+            elif _kernels.count_outside_box(cells.voxels, lo, hi):
                 outside = ~np.all((cells.voxels >= lo) & (cells.voxels < hi), axis=1)
                 first = tuple(int(v) for v in cells.voxels[int(np.flatnonzero(outside)[0])])
                 raise ValueError(

@@ -614,8 +614,8 @@ class RollingOccupancyMap:
             key, dirty = next(iter(self._evicting.items()))
             lo, hi = self._coords.chunk_voxel_bounds(key)
             if dirty and self._io is not None:
-                voxels, values = self._map.grid.take_box(lo, hi, remove=False)
-                self._io.submit_save(key, ChunkCells(voxels, values))
+                blocks = self._map.grid.copy_box(lo, hi)  # cells are worked out by the saver
+                self._io.submit_save(key, ChunkCells.from_blocks(blocks, lo, hi))
                 self._evicting[key] = False  # saved; only the removal is left
                 self._counters.chunks_saved += 1
             self._map.grid.remove_box(lo, hi)

@@ -1,4 +1,5 @@
-"""``count_box_cells`` and ``remove_box`` (compiled and ``.py_func``) against a dict model."""
+"""Box kernels (``count_box_cells``, ``remove_box``, ``copy_box_blocks``; compiled and
+``.py_func``) against a dict model and against ``take_box``."""
 
 from __future__ import annotations
 
@@ -112,3 +113,22 @@ def test_grid_remove_box_ignores_empty_boxes_and_grids() -> None:
     assert grid.remove_box(*box((-8, -8, -8), (8, 8, 8))) == sum(
         inside(v, (-8, -8, -8), (8, 8, 8)) for v in model
     )
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["jit", "py_func"])
+def test_copied_blocks_give_take_box_cells_in_its_order(
+    compiled: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What an eviction hands the saver (block copies) turns into exactly the cells and the
+    order ``take_box`` gives, for aligned, cutting, empty and oversized boxes."""
+    for name in ("count_box_blocks", "copy_box_blocks", "cells_of_blocks"):
+        monkeypatch.setattr(_kernels, name, kernel(name, compiled))
+    grid, model = filled_grid(11)
+    for lo, hi in BOXES:
+        blocks = grid.copy_box(*box(lo, hi))
+        voxels, values = blocks.cells()
+        want_voxels, want_values = grid.take_box(*box(lo, hi), remove=False)
+        assert np.array_equal(voxels, want_voxels) and np.array_equal(values, want_values)
+        assert blocks.cell_count == sum(inside(v, lo, hi) for v in model), (lo, hi)
+    assert grid_cells(grid) == model  # copying removes nothing
+    assert VoxelGrid().copy_box(*box((0, 0, 0), (8, 8, 8))).cell_count == 0

@@ -1048,6 +1048,129 @@ def count_box_cells(
 
 
 @njit(cache=True, nogil=True)
+def count_box_blocks(
+    table: np.ndarray, block_coords: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> Int:
+    """Number of existing blocks that intersect the half-open voxel box [lo, hi)."""
+    box = _box(lo, hi)
+    count = 0
+    for bx in range(box[0] >> 3, ((box[3] - 1) >> 3) + 1):
+        for by in range(box[1] >> 3, ((box[4] - 1) >> 3) + 1):
+            for bz in range(box[2] >> 3, ((box[5] - 1) >> 3) + 1):
+                if _find_block(table, block_coords, bx, by, bz) >= 0:
+                    count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def copy_box_blocks(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    out_coords: np.ndarray,
+    out_logodds: np.ndarray,
+    out_mask: np.ndarray,
+) -> Int:
+    """Copy the blocks that intersect the voxel box [lo, hi), in Bonxai file order.
+
+    The order is ``take_box_ordered``'s (32^3 roots by (x, y, z), then inner index), and
+    each copied mask keeps only the cells inside the box, so ``cells_of_blocks`` on the
+    copies yields exactly the cells ``take_box_ordered`` would, in the same order. A row
+    copy per block instead of four writes per cell: cheap enough for the mapping thread.
+
+    Args:
+        out_coords: (B, 3) int32 block coordinates; B from ``count_box_blocks``.
+        out_logodds: (B, 512) int32.
+        out_mask: (B, 8) uint64.
+
+    Returns:
+        The number of cells in the copied masks.
+    """
+    box = _box(lo, hi)
+    n = 0
+    cells = 0
+    for rx in range(lo[0] >> 5, ((hi[0] - 1) >> 5) + 1):
+        for ry in range(lo[1] >> 5, ((hi[1] - 1) >> 5) + 1):
+            for rz in range(lo[2] >> 5, ((hi[2] - 1) >> 5) + 1):
+                for inner in range(64):
+                    bx = rx * 4 + (inner & 3)
+                    by = ry * 4 + ((inner >> 2) & 3)
+                    bz = rz * 4 + (inner >> 4)
+                    x0, y0, z0 = bx << 3, by << 3, bz << 3
+                    if x0 + 8 <= lo[0] or x0 >= hi[0] or y0 + 8 <= lo[1] or y0 >= hi[1]:
+                        continue
+                    if z0 + 8 <= lo[2] or z0 >= hi[2]:
+                        continue
+                    b = _find_block(table, block_coords, bx, by, bz)
+                    if b < 0:
+                        continue
+                    inside = (
+                        x0 >= lo[0] and x0 + 8 <= hi[0] and y0 >= lo[1] and y0 + 8 <= hi[1]
+                    ) and (z0 >= lo[2] and z0 + 8 <= hi[2])
+                    out_coords[n, 0] = bx
+                    out_coords[n, 1] = by
+                    out_coords[n, 2] = bz
+                    for w in range(MASK_WORDS):
+                        word = mask[b, w]
+                        if not inside:
+                            rest = word
+                            while rest:
+                                k = _lowest_bit_index(rest)
+                                bit = np.uint64(1) << np.uint64(k)
+                                rest ^= bit
+                                ci = w * 64 + k
+                                if not _in_box(
+                                    x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box
+                                ):
+                                    word ^= bit
+                        out_mask[n, w] = word
+                        cells += _popcount(word)
+                    for i in range(LEAF_CELLS):
+                        out_logodds[n, i] = logodds[b, i]
+                    n += 1
+    return cells
+
+
+@njit(cache=True, nogil=True)
+def cells_of_blocks(
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    out_voxels: np.ndarray,
+    out_logodds: np.ndarray,
+) -> Int:
+    """The cells of copied blocks, block by block, mask words and bits ascending.
+
+    Args:
+        block_coords: (B, 3) int32; logodds (B, 512) int32; mask (B, 8) uint64.
+        out_voxels: (K, 3) int32 and out_logodds (K,) int32, K = the masks' cell count.
+
+    Returns:
+        The number of cells written.
+    """
+    count = 0
+    for j in range(block_coords.shape[0]):
+        x0 = np.int64(block_coords[j, 0]) << 3
+        y0 = np.int64(block_coords[j, 1]) << 3
+        z0 = np.int64(block_coords[j, 2]) << 3
+        for w in range(MASK_WORDS):
+            word = mask[j, w]
+            while word:
+                k = _lowest_bit_index(word)
+                word &= word - np.uint64(1)
+                ci = w * 64 + k
+                out_voxels[count, 0] = x0 + (ci & 7)
+                out_voxels[count, 1] = y0 + ((ci >> 3) & 7)
+                out_voxels[count, 2] = z0 + (ci >> 6)
+                out_logodds[count] = logodds[j, ci]
+                count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
 def remove_box(
     table: np.ndarray,
     block_coords: np.ndarray,

@@ -20,6 +20,7 @@ never a mix of sizes.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -28,7 +29,7 @@ from numpy.typing import NDArray
 from rolling_bonxai.grid import _kernels as k
 from rolling_bonxai.grid._reserve import physical_memory_bytes, release_rows, reserve
 
-__all__ = ["BLOCK_BYTES", "VoxelGrid"]
+__all__ = ["BLOCK_BYTES", "BoxBlocks", "VoxelGrid"]
 
 BLOCK_BYTES = 4 * k.LEAF_CELLS + 8 * k.MASK_WORDS * 4 + 2 * (8 + 4) + 12
 """Bytes per allocated block: log-odds, four masks (exists, touched, endpoint, the second
@@ -75,6 +76,38 @@ class _Storage(NamedTuple):
 
     arrays: _GridArrays
     room: tuple[NDArray[np.generic], ...] | None
+
+
+@dataclass(frozen=True, slots=True)
+class BoxBlocks:
+    """Copies of the blocks of a voxel box, each mask cut to the box, in Bonxai file order.
+
+    What :meth:`VoxelGrid.copy_box` hands over instead of cells: one row copy per block is
+    cheap on the mapping thread, and :meth:`cells` (the per-cell work) can run elsewhere.
+
+    Attributes:
+        coords: (B, 3) int32 block coordinates (voxel index >> 3).
+        logodds: (B, 512) int32 log-odds rows.
+        mask: (B, 8) uint64 existence masks, restricted to the box.
+        cell_count: cells in the masks.
+    """
+
+    coords: NDArray[np.int32]
+    logodds: NDArray[np.int32]
+    mask: NDArray[np.uint64]
+    cell_count: int
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the copies."""
+        return int(self.coords.nbytes + self.logodds.nbytes + self.mask.nbytes)
+
+    def cells(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        """The cells, as :meth:`VoxelGrid.take_box` returns them: (K, 3) voxels, (K,) values."""
+        voxels = np.zeros((self.cell_count, 3), dtype=np.int32)
+        values = np.zeros(self.cell_count, dtype=np.int32)
+        k.cells_of_blocks(self.coords, self.logodds, self.mask, voxels, values)
+        return voxels, values
 
 
 class VoxelGrid:
@@ -289,6 +322,37 @@ class VoxelGrid:
         elif remove:
             self.remove_box(box_lo, box_hi)  # blocks without cells, if any, go all the same
         return out_voxels, out_values
+
+    def copy_box(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> BoxBlocks:
+        """Copies of the blocks of the voxel box [lo, hi), masks cut to the box.
+
+        Their :meth:`BoxBlocks.cells` are ``take_box(lo, hi, remove=False)``'s, in its order.
+        """
+        box_lo = np.asarray(lo, dtype=np.int64)
+        box_hi = np.asarray(hi, dtype=np.int64)
+        a = self._arrays
+        count = 0
+        if self.block_count and np.all(box_hi > box_lo):
+            count = int(k.count_box_blocks(a.table, a.block_coords, box_lo, box_hi))
+        coords = np.zeros((count, 3), dtype=np.int32)
+        logodds = np.zeros((count, k.LEAF_CELLS), dtype=np.int32)
+        mask = np.zeros((count, k.MASK_WORDS), dtype=np.uint64)
+        cells = 0
+        if count:
+            cells = int(
+                k.copy_box_blocks(
+                    a.table,
+                    a.block_coords,
+                    a.logodds,
+                    a.mask,
+                    box_lo,
+                    box_hi,
+                    coords,
+                    logodds,
+                    mask,
+                )
+            )
+        return BoxBlocks(coords, logodds, mask, cells)
 
     def remove_box(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> int:
         """Delete the cells in the voxel box [lo, hi) without copying them out.

@@ -166,7 +166,7 @@ class ChunkCells:
 
     __slots__ = ("_blocks", "_box", "_count", "_lock", "_logodds", "_voxels")
 
-    def __init__(self, voxels: ArrayLike, logodds: ArrayLike) -> None:
+    def __init__(self, voxels: NDArray[np.int32], logodds: NDArray[np.int32]) -> None:
         vox = _frozen_int32("voxels", voxels, 2)
         lo = _frozen_int32("logodds", logodds, 1)
         if vox.shape[0] != lo.shape[0]:

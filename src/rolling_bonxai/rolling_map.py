@@ -291,6 +291,8 @@ class RollingOccupancyMap:
         self._retry_at: dict[ChunkKey, float] = {}  # failed reads: monotonic time to ask again
         self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
+        # The active-chunk lookup table of the last update and the keys it was built from.
+        self._lut: tuple[frozenset[ChunkKey], NDArray[np.int64], NDArray[np.uint8]] | None = None
         self._counters = _Counters()
         self._closed = False
         self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
@@ -768,13 +770,17 @@ class RollingOccupancyMap:
         return 1
 
     def _chunk_filter(self) -> ChunkFilter:
-        keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64).reshape(-1, 3)
-        lut_lo = keys.min(axis=0)
-        shape = tuple(int(x) for x in keys.max(axis=0) - lut_lo + 1)
-        active = np.zeros(shape, dtype=np.uint8)
-        if self._active:
-            index = keys - lut_lo
-            active[index[:, 0], index[:, 1], index[:, 2]] = 1
+        """The active chunks as the update kernel's lookup table (rebuilt when they change)."""
+        if self._lut is None or self._active.keys() != self._lut[0]:
+            keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64)
+            keys = keys.reshape(-1, 3)
+            lut_lo = keys.min(axis=0)
+            active = np.zeros(tuple(int(x) for x in keys.max(axis=0) - lut_lo + 1), np.uint8)
+            if self._active:
+                index = keys - lut_lo
+                active[index[:, 0], index[:, 1], index[:, 2]] = 1
+            self._lut = (frozenset(self._active), lut_lo, active)
+        _, lut_lo, active = self._lut
         return ChunkFilter(
             voxels_per_chunk=self._coords.voxels_per_chunk,
             offset=self._coords.voxel_offset,

@@ -6,7 +6,9 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+from rolling_bonxai import rolling_map
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.rolling_map import RollingOccupancyMap
 from tests.conftest import ring_scan, rolling_params
@@ -62,3 +64,28 @@ def test_deterministic_mode_takes_the_whole_share(store_root: Path) -> None:
         assert rm._eviction_budget_s() == math.inf
         jump(rm, 40.01)
         assert rm.stats().evicting_chunks == 27 - math.ceil(27 / 8)
+
+
+def test_a_scan_whose_load_merges_used_the_budget_takes_no_eviction(
+    store_root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Load merges come out of the eviction budget: a scan that merged loads and has no
+    budget left takes no chunk while the backlog is within its bound."""
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        origin = np.array([0.0, 0.05, 0.05])
+        rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+        jump(rm, 40.0)
+        rm._drain_evictions(27)
+        assert rm.flush(timeout_s=30)
+        jump(rm, 0.0)  # back: loads of the saved chunks requested, the 27 at 40 m deactivated
+        io = rm._io
+        assert io is not None and io.wait_for_loads(timeout_s=30)  # finished, not merged yet
+        waiting = rm.stats().evicting_chunks
+        assert waiting == 27
+        monkeypatch.setattr(rolling_map, "_EVICTION_SHARE", 0.0)  # no budget at all
+        stats = rm.insert_point_cloud(np.zeros((0, 3)), (0.01, 0.05, 0.05))
+        assert stats.chunks_loaded > 0 and not stats.transition
+        assert rm.stats().evicting_chunks == waiting  # the merges took the scan's budget
+        assert rm.wait_for_loads(timeout_s=30)  # merges what is left
+        jump(rm, 0.02)  # nothing merged: at least one chunk, as before
+        assert rm.stats().evicting_chunks < waiting

@@ -416,10 +416,12 @@ class RollingOccupancyMap:
         self._check_reach(cloud, sensor, range_m)
 
         with deferred_sigint():
+            merge_started = time.perf_counter()
             with self._writing():
                 loaded = self._merge_finished_loads(math.inf if self._deterministic else None)
                 self._retry_failed_loads()
                 self._request_refreshes()
+            merged_s = time.perf_counter() - merge_started
             moved = self._transitions.update(sensor)
             with self._writing():
                 created, evicted, requested = self._update_window(sensor) if moved else (0, 0, 0)
@@ -431,7 +433,9 @@ class RollingOccupancyMap:
                 result = self._integrate(cloud, sensor, range_m)
             self._last_integrate_s = time.perf_counter() - integrate_started
             with self._writing():
-                self._drain_evictions(self._eviction_share(moved), self._eviction_budget_s())
+                budget_s = self._eviction_budget_s() - merged_s
+                share = 0 if loaded and budget_s <= 0 else self._eviction_share(moved)
+                self._drain_evictions(share, budget_s)
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -646,8 +650,10 @@ class RollingOccupancyMap:
         return math.ceil(len(self._evicting) / _EVICTION_SPREAD_SCANS)
 
     def _eviction_budget_s(self) -> float:
-        """Time a scan may spend on evictions: a share of the last update's time.
+        """Time a scan may spend on evictions and load merges: a share of the last update's.
 
+        The scan's load merges come out of it first; a scan whose merges used it all takes
+        no eviction (unless the backlog is over its bound), any other at least one chunk.
         Unlimited in deterministic mode (the count alone decides, on any machine speed).
         """
         if self._deterministic:

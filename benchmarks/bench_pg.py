@@ -5,12 +5,16 @@ as the ``postgres`` user when run as root) and stops it at the end.
 
     PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py            # everything
     PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py --quick    # fewer chunks/scans
+    PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py --only-split-loop  # part 2 only
 
 1. Chunk saves and loads per second from 1 and from 4 processes (each its own store and
    keys; a chunk of 2,000 cells, about the size of a 4 m chunk at 0.2 m of the real loop).
 2. The real loop (``hku_avia_loop``, 314 scans, 0.2 m, 4 m chunks) split in two halves mapped
    at once by two robot processes into one database map, against one robot mapping every
    scan: Jaccard of occupied voxels, and the cells whose values differ, sorted by cause.
+   Also one robot mapping the second half first and then the first half (no second robot,
+   no merge) against one robot mapping every scan in order: what the order of observation
+   alone does to one robot's map.
 3. Mapping latency (insert time per scan) of one robot with the database store against the
    folder store.
 """
@@ -167,21 +171,28 @@ def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> d
     "at once" vs "one robot" is the target; "one after the other" vs "one robot" shows what
     the split alone costs (the second robot starts with its own window), and "at once" vs
     "one after the other" what mapping at the same time costs (the clamping order).
+    "halves swapped" is one robot mapping the second half first and then the first half
+    into one map (two replay processes, one after the other: no concurrency, no merge);
+    against "one robot" it shows what the order of observation alone changes.
     """
     params = _params_file(folder, max_range_m)
     half = scans // 2
     tag = f"{os.getpid()}_{int(max_range_m)}"
-    duo, seq, solo = (f"{base_url}?map=loop_{n}_{tag}" for n in ("duo", "seq", "solo"))
+    duo, seq, swap, solo = (
+        f"{base_url}?map=loop_{n}_{tag}" for n in ("duo", "seq", "swap", "solo")
+    )
     t0 = time.perf_counter()
     robots = [_robot(params, duo, 0, half), _robot(params, duo, half, scans - half)]
     merges = sum(_finish(proc) for proc in robots)
     duo_s = time.perf_counter() - t0
     _finish(_robot(params, seq, 0, half))
     _finish(_robot(params, seq, half, scans - half))
+    _finish(_robot(params, swap, half, scans - half))
+    _finish(_robot(params, swap, 0, half))
     t0 = time.perf_counter()
     _finish(_robot(params, solo, 0, scans))
     solo_s = time.perf_counter() - t0
-    a, s, b = _db_cells(duo), _db_cells(seq), _db_cells(solo)
+    a, s, w, b = _db_cells(duo), _db_cells(seq), _db_cells(swap), _db_cells(solo)
     opts = occupancy_options(RollingParams())
     clamp = (opts.clamp_min_logodds, opts.clamp_max_logodds)
     return {
@@ -193,6 +204,7 @@ def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> d
         "at_once_vs_one_robot": _compare(a, b, clamp),
         "one_after_the_other_vs_one_robot": _compare(s, b, clamp),
         "at_once_vs_one_after_the_other": _compare(a, s, clamp),
+        "one_robot_halves_swapped_vs_one_robot": _compare(w, b, clamp),
     }
 
 
@@ -233,14 +245,16 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--output", type=Path, default=None)
-    parser.add_argument("--only-latency", action="store_true", help="skip parts 1 and 2")
+    only = parser.add_mutually_exclusive_group()
+    only.add_argument("--only-latency", action="store_true", help="skip parts 1 and 2")
+    only.add_argument("--only-split-loop", action="store_true", help="skip parts 1 and 3")
     args = parser.parse_args()
     count = 100 if args.quick else 400
     scans = 120 if args.quick else 314
     server, top = launch()
     doc: dict[str, Any] = {"machine": machine_info()}
     try:
-        if not args.only_latency:
+        if not (args.only_latency or args.only_split_loop):
             doc["throughput"] = [throughput(server.base_url, n, count) for n in (1, 4)]
         if (LOOP / "Scans").is_dir():
             with tempfile.TemporaryDirectory() as tmp:
@@ -248,7 +262,8 @@ def main() -> int:
                     doc["split_loop"] = [
                         split_loop(server.base_url, Path(tmp), scans, r) for r in (30.0, 8.0)
                     ]
-                doc["latency"] = latency(server.base_url, Path(tmp), scans)
+                if not args.only_split_loop:
+                    doc["latency"] = latency(server.base_url, Path(tmp), scans)
         else:
             doc["split_loop"] = f"skipped: {LOOP} is absent"
     finally:

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 
     from rolling_bonxai.config import RollingParams
     from rolling_bonxai.pipeline.run import RunSummary, ScanReport
+    from rolling_bonxai.storage.copy import CopyReport
 
 __all__ = ["app", "main"]
 
@@ -112,25 +113,20 @@ def _mapped_errors() -> Iterator[None]:
         raise _fail(f"cannot access{where}: {err.strerror or err}", EXIT_FAILED) from None
 
 
+def _copied_note(report: CopyReport) -> None:
+    """Tell that a database map was read into a temporary folder (``store_as_folder``)."""
+    _stderr().print(
+        f"read {report.chunks} chunks of {report.source} into a temporary folder",
+        highlight=False,
+    )
+
+
 @contextmanager
 def _store_as_folder(store: str) -> Iterator[Path]:
     """The folder of a folder store; a database map is copied into a temporary folder first."""
-    from rolling_bonxai.storage.base import folder_of, is_database_url
+    from rolling_bonxai.storage.copy import store_as_folder
 
-    if not is_database_url(store):
-        yield folder_of(store)
-        return
-    import tempfile
-
-    from rolling_bonxai.storage.copy import copy_store
-
-    with tempfile.TemporaryDirectory(prefix="rolling-bonxai-db-") as tmp:
-        folder = Path(tmp) / "chunks"
-        report = copy_store(store, folder)
-        _stderr().print(
-            f"read {report.chunks} chunks of {report.source} into a temporary folder",
-            highlight=False,
-        )
+    with store_as_folder(store, on_copied=_copied_note) as folder:
         yield folder
 
 
@@ -400,8 +396,13 @@ def _viewer(err: Console, foxglove: str | None, mcap: Path | None) -> Iterator[l
 @app.command(short_help="A simulated city drive: map, pictures, revisit check.")
 def demo(
     out: Annotated[
-        Path, typer.Option(help="Output folder; the chunk store is <out>/chunks (wiped first).")
+        Path,
+        typer.Option(
+            help="Output folder: summary.json, touched_chunks.txt, pictures and, without "
+            "--store, the chunk store <out>/chunks (a previous demo output is wiped first)."
+        ),
     ] = Path("rolling_bonxai_demo"),
+    store: StoreOption = None,
     resolution: Annotated[float, typer.Option(help="Voxel edge length, metres.", min=0.001)] = 0.2,
     chunk_size: Annotated[
         float, typer.Option(help="Chunk edge length, metres (a whole number of voxels).")
@@ -440,6 +441,11 @@ def demo(
     Needs no data and no ROS. Writes <out>/chunks (the map), summary.json, touched_chunks.txt,
     map.png and memory.png. Ctrl-C or SIGTERM stops cleanly after saving every chunk (exit
     130 / 143). Exits 1 if the reloaded start area differs from what the run mapped.
+
+    With --store the map goes there instead of <out>/chunks (a folder or a database map,
+    which must hold no chunks yet: the demo never deletes anything from it); the revisit
+    check reloads the start area from that store, map.png is drawn from it (a database map
+    is read into a temporary folder first), and the other files still go to --out.
     """
     from rolling_bonxai.demo import DemoConfig, run_demo
 
@@ -462,6 +468,7 @@ def demo(
             load_threads=load_threads,
             pictures=pictures,
             revisit_check=revisit_check,
+            store=store,
         )
         with _StopSignals() as stop, _viewer(err, foxglove, mcap) as sinks:
             result = _run_stoppable(
@@ -482,7 +489,8 @@ def demo(
         console.print(
             f"revisit check: {revisit.occupied_identical} of {revisit.occupied_expected} voxels "
             f"identical ({revisit.cells_identical} of {revisit.cells_expected} cells with equal "
-            f"log-odds, {len(revisit.chunks)} chunks reloaded in {revisit.wait_s:.2f} s)",
+            f"log-odds, {len(revisit.chunks)} chunks reloaded from {revisit.store} in "
+            f"{revisit.wait_s:.2f} s)",
             highlight=False,
         )
         if not revisit.passed:

@@ -7,7 +7,9 @@ results come back as dataclasses that the CLI renders.
 
 * :func:`run_demo` flies a simulated spinning lidar through :func:`rolling_bonxai.sim.city_world`
   with disk persistence on, writes pictures and ``summary.json``, then reopens the saved map
-  and checks that an area mapped early comes back bit-identical (the *revisit check*).
+  and checks that an area mapped early comes back bit-identical (the *revisit check*). The
+  map goes to ``<out>/chunks``, or to a store the caller names (a folder or a database map,
+  which must hold no chunks yet: the demo never deletes anything from a store it is given).
 * replay (PCD folders and bags) is in :mod:`rolling_bonxai.replay`; both run the one
   mapping loop of :mod:`rolling_bonxai.pipeline`.
 * the read-only folder tools (inspect, export) are in :mod:`rolling_bonxai.folder_tools`.
@@ -46,6 +48,7 @@ from rolling_bonxai.pipeline.run import (
 )
 from rolling_bonxai.pipeline.server import CloudResult, ServerCore
 from rolling_bonxai.pipeline.source import Frame
+from rolling_bonxai.storage.base import folder_of, is_database_url, open_store, store_overrides
 from rolling_bonxai.types import ChunkKey
 
 __all__ = [
@@ -88,6 +91,8 @@ class RevisitResult:
         cells_extra: Cells after the reload that the first run did not have.
         wait_s: Time waiting for the loads, seconds.
         passed: Everything identical (and nothing extra).
+        store: The store the check reopened and loaded from (a folder, or a database URL
+            without password).
     """
 
     chunks: list[ChunkKey]
@@ -99,6 +104,7 @@ class RevisitResult:
     cells_extra: int
     wait_s: float
     passed: bool
+    store: str = ""
 
 
 @dataclass(slots=True)
@@ -140,7 +146,8 @@ class DemoConfig:
     """Settings of :func:`run_demo` (the CLI's ``demo`` options).
 
     Attributes:
-        out_dir: Output folder; the chunk store is ``<out_dir>/chunks``.
+        out_dir: Output folder (summary, touched chunks, pictures); the chunk store is
+            ``<out_dir>/chunks`` unless ``store`` names another.
         resolution_m: Voxel edge, metres.
         chunk_size_m: Chunk edge, metres (a whole number of voxels).
         radius: Neighbourhood radius, chunks (Chebyshev).
@@ -156,6 +163,9 @@ class DemoConfig:
         save_threads: Chunk save workers.
         pictures: Write ``map.png`` and ``memory.png``.
         revisit_check: Reload the map and compare the start area.
+        store: Chunk store instead of ``<out_dir>/chunks``: a folder, ``file://`` URL or
+            ``postgresql://...?map=`` URL. It must hold no chunks yet (the demo refuses
+            one that does and never deletes anything in it); None = ``<out_dir>/chunks``.
     """
 
     out_dir: Path = Path("rolling_bonxai_demo")
@@ -174,6 +184,7 @@ class DemoConfig:
     save_threads: int = 2
     pictures: bool = True
     revisit_check: bool = True
+    store: str | None = None
 
     def __post_init__(self) -> None:
         if self.rows < 1 or self.cols < 1:
@@ -184,18 +195,26 @@ class DemoConfig:
             raise ValueError(f"distance_m must be > 0, got {self.distance_m}")
         if self.max_scans is not None and self.max_scans < 1:
             raise ValueError(f"max_scans must be >= 1, got {self.max_scans}")
+        if self.store is not None and not is_database_url(self.store):
+            folder_of(self.store)  # a ValueError for an unknown URL scheme
 
     @property
     def store_dir(self) -> Path:
-        """``<out_dir>/chunks``."""
+        """``<out_dir>/chunks`` (the store when ``store`` is None)."""
         return self.out_dir / "chunks"
+
+    @property
+    def store_target(self) -> str:
+        """The store the run maps into: ``store``, else ``<out_dir>/chunks``."""
+        return self.store if self.store is not None else str(self.store_dir)
 
 
 def demo_params(config: DemoConfig) -> RollingParams:
-    """The map parameters of a demo run (disk persistence on, into ``config.store_dir``).
+    """The map parameters of a demo run (disk persistence on, into ``config.store_target``).
 
     Raises:
-        ConfigError: if the resolution / chunk size / radius are invalid.
+        ConfigError: if the resolution / chunk size / radius are invalid, or the store URL
+            holds a password.
     """
     return RollingParams().with_overrides(
         **{
@@ -204,10 +223,9 @@ def demo_params(config: DemoConfig) -> RollingParams:
             "rolling.coordinate_system.chunk_size": config.chunk_size_m,
             "rolling.loading_policy.name": "neighbourhood",
             "rolling.loading_policy.neighborhood.radius": config.radius,
-            "rolling.storage.full_save_folder_path": str(config.store_dir),
-            "rolling.asyncio.enable_io": True,
             "rolling.asyncio.num_load_threads": config.load_threads,
             "rolling.asyncio.num_save_threads": config.save_threads,
+            **store_overrides(config.store_target),  # I/O on
         }
     )
 
@@ -235,6 +253,43 @@ def prepare_demo_output(out_dir: Path) -> list[Path]:
         )
     names = ("chunks", *_DEMO_FILES)
     return [out_dir / n for n in names if (out_dir / n).exists()]
+
+
+def _check_given_store(config: DemoConfig, params: RollingParams, stale: list[Path]) -> str:
+    """Open the store named by ``config.store`` once: reachable, same geometry, no chunks.
+
+    A folder store that is the previous demo's ``<out>/chunks`` (about to be wiped with the
+    rest of the previous output) is not checked for chunks.
+
+    Returns:
+        The store's location for messages (a database URL without password).
+
+    Raises:
+        RollingBonxaiError: if the store holds chunks, cannot be reached or has another
+            geometry.
+    """
+    target = config.store_target
+    wiped = not is_database_url(target) and any(
+        folder_of(target).resolve() == p.resolve() for p in stale
+    )
+    store = open_store(
+        target,
+        resolution=params.occupancy.resolution,
+        chunk_size=params.rolling.coordinate_system.chunk_size,
+    )
+    try:
+        held = 0 if wiped else len(store.keys())
+        location = store.location
+    finally:
+        store.close()
+    if held:
+        what = "?map= name" if is_database_url(target) else "folder"
+        raise RollingBonxaiError(
+            f"refusing to map into {location}: it already holds {held} chunk(s), and the demo "
+            f"never deletes anything from a store given with --store; use another {what} "
+            "(or empty it yourself)"
+        )
+    return location
 
 
 def _wipe(paths: Iterable[Path]) -> None:
@@ -275,6 +330,9 @@ def run_demo(
 
     params = demo_params(config)
     stale = prepare_demo_output(config.out_dir)
+    location = str(config.store_dir)
+    if config.store is not None:
+        location = _check_given_store(config, params, stale)
     if stale:
         names = ", ".join(p.name for p in stale)
         notify(f"removing the previous demo output in {config.out_dir}: {names}")
@@ -297,7 +355,7 @@ def run_demo(
     notify(
         f"flying {float(distances[-1]):.0f} m ({n_scans} scans of {config.rows}x{config.cols} "
         f"beams, {config.max_range_m:g} m range) through a {world.primitive_count}-object city; "
-        f"chunks are saved to {config.store_dir}"
+        f"chunks are saved to {location}"
     )
 
     source = SimulatedDrive(world, poses, config)
@@ -431,6 +489,7 @@ def _revisit(
             rm.insert_point_cloud(empty, positions[0])
         wait_s = time.perf_counter() - started
         reloaded = {k: rm.chunk_cells(k) for k in region if k in set(rm.active_chunks())}
+        store = rm.store.location if rm.store is not None else ""
     occ_expected = occ_same = occ_extra = cells_expected = cells_same = cells_extra = 0
     for key in region:
         zero = (np.zeros((0, 3), np.int32), np.zeros(0, np.int32))
@@ -471,6 +530,7 @@ def _revisit(
         cells_extra=cells_extra,
         wait_s=wait_s,
         passed=passed,
+        store=store,
     )
 
 
@@ -492,15 +552,21 @@ def _draw_pictures(
         result.notes.append(f"pictures skipped: {err}")
         notify(f"pictures skipped: {err}")
         return
-    notify("drawing the saved map (reading every chunk file back)")
+    from rolling_bonxai.storage.copy import CopyReport, store_as_folder
+
+    def copied(report: CopyReport) -> None:
+        notify(f"read {report.chunks} chunks of {report.source} into a temporary folder")
+
+    notify("drawing the saved map (reading every chunk back from the store)")
     map_png = config.out_dir / "map.png"
-    drawn = draw_store_map(
-        config.store_dir,
-        map_png,
-        trajectory=positions,
-        chunk_size_m=config.chunk_size_m,
-        threshold_logodds=occupancy_options(params).threshold_logodds,
-    )
+    with store_as_folder(config.store_target, on_copied=copied) as folder:
+        drawn = draw_store_map(
+            folder,
+            map_png,
+            trajectory=positions,
+            chunk_size_m=config.chunk_size_m,
+            threshold_logodds=occupancy_options(params).threshold_logodds,
+        )
     result.notes.extend(drawn.notes)
     memory_png = config.out_dir / "memory.png"
     draw_run_plots(

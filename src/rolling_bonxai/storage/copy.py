@@ -3,21 +3,27 @@
 Chunk bytes are copied unchanged (they are opaque to stores), with each chunk's modification
 time; the destination gets the source's geometry in its manifest. Afterwards every chunk is
 read back from a fresh read-only view of the destination and compared byte for byte.
+
+:func:`store_as_folder` gives the folder of a folder store as it is, and a database map as a
+verified copy in a temporary folder, for the tools that read folders (inspect, export, the
+demo's map picture).
 """
 
 from __future__ import annotations
 
 import logging
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from rolling_bonxai.errors import StorageError
-from rolling_bonxai.storage.base import ChunkStore, open_store
+from rolling_bonxai.storage.base import ChunkStore, folder_of, is_database_url, open_store
 from rolling_bonxai.storage.postgres import PostgresChunkStore
 
-__all__ = ["CopyReport", "copy_store"]
+__all__ = ["CopyReport", "copy_store", "store_as_folder"]
 
 log = logging.getLogger(__name__)
 
@@ -158,3 +164,36 @@ def _verify(destination: str | Path, written: dict[Key, bytes], clock_ns: Callab
             + "; ".join(bad[:10])
         )
     return len(written)
+
+
+@contextmanager
+def store_as_folder(
+    store: str | Path, *, on_copied: Callable[[CopyReport], None] | None = None
+) -> Iterator[Path]:
+    """The store as a folder: a folder store's own folder, a database map copied first.
+
+    A database map is read (read-only: no access stamps are written) into a new temporary
+    folder with :func:`copy_store`, which is deleted when the ``with`` block ends; the
+    database is never changed.
+
+    Args:
+        store: A folder, ``file://`` URL or ``postgresql://...?map=`` URL.
+        on_copied: Called with the copy's report once a database map has been copied (not
+            called for a folder store), e.g. to tell the user.
+
+    Yields:
+        The folder to read.
+
+    Raises:
+        StorageError: If the database map cannot be read or has no manifest.
+        ValueError: For an unknown URL scheme.
+    """
+    if not is_database_url(str(store)):
+        yield folder_of(store)
+        return
+    with tempfile.TemporaryDirectory(prefix="rolling-bonxai-db-") as tmp:
+        folder = Path(tmp) / "chunks"
+        report = copy_store(store, folder)
+        if on_copied is not None:
+            on_copied(report)
+        yield folder

@@ -6,6 +6,7 @@ as the ``postgres`` user when run as root) and stops it at the end.
     PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py            # everything
     PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py --quick    # fewer chunks/scans
     PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py --only-split-loop  # part 2 only
+    PYTHONPATH=src:. .venv/bin/python benchmarks/bench_pg.py --only-split-loop --wide-clamps
 
 1. Chunk saves and loads per second from 1 and from 4 processes (each its own store and
    keys; a chunk of 2,000 cells, about the size of a 4 m chunk at 0.2 m of the real loop).
@@ -15,6 +16,8 @@ as the ``postgres`` user when run as root) and stops it at the end.
    Also one robot mapping the second half first and then the first half (no second robot,
    no merge) against one robot mapping every scan in order: what the order of observation
    alone does to one robot's map.
+   ``--wide-clamps`` moves the sensor model's clamps far out (17 hits or 35 misses in a row
+   reach them instead of 5), which shows how much of each difference the clamps make.
 3. Mapping latency (insert time per scan) of one robot with the database store against the
    folder store.
 """
@@ -100,14 +103,23 @@ def throughput(base_url: str, processes: int, count: int) -> dict[str, float]:
     }
 
 
-def _params_file(folder: Path, max_range_m: float) -> Path:
-    params = RollingParams().with_overrides(
+WIDE_CLAMPS = {"sensor_model.min": 1e-6, "sensor_model.max": 1.0 - 1e-6}
+"""``--wide-clamps``: log-odds -13.8 / +13.8 instead of -1.99 / +3.48 (0.12 / 0.97): a cell
+needs 17 hits or 35 misses in a row to reach one, instead of 5 of either."""
+
+
+def _loop_params(max_range_m: float, wide_clamps: bool) -> RollingParams:
+    return RollingParams().with_overrides(
         **{
             "occupancy.resolution": RES,
             "rolling.coordinate_system.chunk_size": CHUNK,
             "sensor_model.max_range": max_range_m,
+            **(WIDE_CLAMPS if wide_clamps else {}),
         }
     )
+
+
+def _params_file(folder: Path, params: RollingParams) -> Path:
     path = folder / "params.yaml"
     path.write_text(dump_params(params), encoding="utf-8")
     return path
@@ -165,7 +177,9 @@ def _compare(a: Cells, b: Cells, clamp: tuple[int, int]) -> dict[str, Any]:
     }
 
 
-def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> dict[str, Any]:
+def split_loop(
+    base_url: str, folder: Path, scans: int, max_range_m: float, wide_clamps: bool = False
+) -> dict[str, Any]:
     """Two robots (halves of the loop) at once, the same two one after the other, one robot.
 
     "at once" vs "one robot" is the target; "one after the other" vs "one robot" shows what
@@ -174,8 +188,10 @@ def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> d
     "halves swapped" is one robot mapping the second half first and then the first half
     into one map (two replay processes, one after the other: no concurrency, no merge);
     against "one robot" it shows what the order of observation alone changes.
+    ``wide_clamps``: the sensor model's clamps moved far out (:data:`WIDE_CLAMPS`).
     """
-    params = _params_file(folder, max_range_m)
+    loop_params = _loop_params(max_range_m, wide_clamps)
+    params = _params_file(folder, loop_params)
     half = scans // 2
     tag = f"{os.getpid()}_{int(max_range_m)}"
     duo, seq, swap, solo = (
@@ -185,26 +201,30 @@ def split_loop(base_url: str, folder: Path, scans: int, max_range_m: float) -> d
     robots = [_robot(params, duo, 0, half), _robot(params, duo, half, scans - half)]
     merges = sum(_finish(proc) for proc in robots)
     duo_s = time.perf_counter() - t0
-    _finish(_robot(params, seq, 0, half))
-    _finish(_robot(params, seq, half, scans - half))
-    _finish(_robot(params, swap, half, scans - half))
-    _finish(_robot(params, swap, 0, half))
+    seq_merges = _finish(_robot(params, seq, 0, half))
+    seq_merges += _finish(_robot(params, seq, half, scans - half))
+    swap_merges = _finish(_robot(params, swap, half, scans - half))
+    swap_merges += _finish(_robot(params, swap, 0, half))
     t0 = time.perf_counter()
     _finish(_robot(params, solo, 0, scans))
     solo_s = time.perf_counter() - t0
     a, s, w, b = _db_cells(duo), _db_cells(seq), _db_cells(swap), _db_cells(solo)
-    opts = occupancy_options(RollingParams())
+    opts = occupancy_options(loop_params)
     clamp = (opts.clamp_min_logodds, opts.clamp_max_logodds)
     return {
         "scans": scans,
         "max_range_m": max_range_m,
+        "wide_clamps": wide_clamps,
         "robots_at_once_wall_s": duo_s,
         "one_robot_wall_s": solo_s,
         "merged_saves": merges,
+        "one_after_the_other_merged_saves": seq_merges,
+        "halves_swapped_merged_saves": swap_merges,
         "at_once_vs_one_robot": _compare(a, b, clamp),
         "one_after_the_other_vs_one_robot": _compare(s, b, clamp),
         "at_once_vs_one_after_the_other": _compare(a, s, clamp),
         "one_robot_halves_swapped_vs_one_robot": _compare(w, b, clamp),
+        "at_once_vs_one_robot_halves_swapped": _compare(a, w, clamp),
     }
 
 
@@ -248,6 +268,11 @@ def main() -> int:
     only = parser.add_mutually_exclusive_group()
     only.add_argument("--only-latency", action="store_true", help="skip parts 1 and 2")
     only.add_argument("--only-split-loop", action="store_true", help="skip parts 1 and 3")
+    parser.add_argument(
+        "--wide-clamps",
+        action="store_true",
+        help="split loop with sensor_model.min/max = 1e-6 / 1 - 1e-6 (far fewer cells clamp)",
+    )
     args = parser.parse_args()
     count = 100 if args.quick else 400
     scans = 120 if args.quick else 314
@@ -260,7 +285,8 @@ def main() -> int:
             with tempfile.TemporaryDirectory() as tmp:
                 if not args.only_latency:
                     doc["split_loop"] = [
-                        split_loop(server.base_url, Path(tmp), scans, r) for r in (30.0, 8.0)
+                        split_loop(server.base_url, Path(tmp), scans, r, args.wide_clamps)
+                        for r in (30.0, 8.0)
                     ]
                 if not args.only_split_loop:
                     doc["latency"] = latency(server.base_url, Path(tmp), scans)

@@ -177,6 +177,39 @@ def _compare(a: Cells, b: Cells, clamp: tuple[int, int]) -> dict[str, Any]:
     }
 
 
+def _seen_by_both_halves(
+    a: Cells, b: Cells, half: int, scans: int, max_range_m: float
+) -> dict[str, int]:
+    """How many cells (all common ones, and those whose values differ) lie within range of a
+    sensor position of each half of the loop (the pose file's positions; sensor at the body
+    origin, as the replay runs here)."""
+    rows = np.loadtxt(LOOP / "optimized_poses.txt", ndmin=2)[:scans]
+    positions = rows[:, [3, 7, 11]]
+    halves = (positions[:half], positions[half:])
+
+    def both(keys: list[tuple[int, int, int]]) -> int:
+        if not keys:
+            return 0
+        centres = (np.asarray(keys, dtype=np.float64) + 0.5) * RES
+        near = np.ones(len(keys), dtype=bool)
+        for pos in halves:
+            hit = np.zeros(len(keys), dtype=bool)
+            for lo in range(0, len(keys), 20_000):  # bounded memory
+                d = np.linalg.norm(centres[lo : lo + 20_000, None, :] - pos[None], axis=2)
+                hit[lo : lo + 20_000] = (d <= max_range_m).any(axis=1)
+            near &= hit
+        return int(near.sum())
+
+    common = sorted(set(a) & set(b))
+    differ = [k for k in common if a[k] != b[k]]
+    return {
+        "cells": len(common),
+        "cells_within_range_of_both_halves": both(common),
+        "cells_differing": len(differ),
+        "differing_within_range_of_both_halves": both(differ),
+    }
+
+
 def split_loop(
     base_url: str, folder: Path, scans: int, max_range_m: float, wide_clamps: bool = False
 ) -> dict[str, Any]:
@@ -225,6 +258,7 @@ def split_loop(
         "at_once_vs_one_after_the_other": _compare(a, s, clamp),
         "one_robot_halves_swapped_vs_one_robot": _compare(w, b, clamp),
         "at_once_vs_one_robot_halves_swapped": _compare(a, w, clamp),
+        "halves_swapped_vs_one_robot_where": _seen_by_both_halves(w, b, half, scans, max_range_m),
     }
 
 

@@ -259,7 +259,7 @@ def _check_given_store(config: DemoConfig, params: RollingParams, stale: list[Pa
     """Open the store named by ``config.store`` once: reachable, same geometry, no chunks.
 
     A folder store that is the previous demo's ``<out>/chunks`` (about to be wiped with the
-    rest of the previous output) is not checked for chunks.
+    rest of the previous output, as without ``store``) is not opened here.
 
     Returns:
         The store's location for messages (a database URL without password).
@@ -269,16 +269,17 @@ def _check_given_store(config: DemoConfig, params: RollingParams, stale: list[Pa
             geometry.
     """
     target = config.store_target
-    wiped = not is_database_url(target) and any(
+    if not is_database_url(target) and any(
         folder_of(target).resolve() == p.resolve() for p in stale
-    )
+    ):
+        return str(folder_of(target))
     store = open_store(
         target,
         resolution=params.occupancy.resolution,
         chunk_size=params.rolling.coordinate_system.chunk_size,
     )
     try:
-        held = 0 if wiped else len(store.keys())
+        held = len(store.keys())
         location = store.location
     finally:
         store.close()

@@ -189,7 +189,8 @@ def test_block_copies_save_the_same_file_and_become_cells_once(
     make_io: Callable[..., ChunkIO],
 ) -> None:
     """An eviction's block copies (``ChunkCells.from_blocks``) write byte for byte the file
-    of the same cells given eagerly; their cells are worked out once, on first use."""
+    of the same cells given eagerly; their cells are worked out once, on first use; and
+    cells given eagerly turn into block rows that set the same cells."""
     rng = np.random.default_rng(12)
     key: Key = (1, -2, 0)
     eager = random_cells(rng, key, 2500)
@@ -205,9 +206,14 @@ def test_block_copies_save_the_same_file_and_become_cells_once(
     io.submit_save(key, eager)
     assert io.flush(timeout_s=WAIT_S)
     assert _file_store(io).read(key, 0) == lazy_file
-    assert lazy.nbytes == lazy.voxels.nbytes + lazy.logodds.nbytes  # the saver made the cells
+    made = lazy.voxels.nbytes + lazy.logodds.nbytes
+    assert lazy.nbytes == lazy.blocks().nbytes + made  # the saver made the cells
     assert lazy.voxels is lazy.voxels and not lazy.voxels.flags.writeable
     assert_same(lazy, eager)
+    twin = VoxelGrid()
+    twin.set_blocks(eager.blocks())
+    assert_same(ChunkCells(*twin.take_box(lo, hi, remove=False)), eager)
+    assert eager.blocks() is eager.blocks()  # made once
     wrong = ChunkCells.from_blocks(grid.copy_box(lo - 1, hi), lo - 1, hi)
     with pytest.raises(ValueError, match=r"reach outside chunk \(1, -2, 0\)"):
         io.submit_save(key, wrong)

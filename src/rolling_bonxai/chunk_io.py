@@ -153,7 +153,8 @@ class ChunkCells:
 
     :meth:`from_blocks` builds one from block copies instead (what an eviction hands over):
     the cells are then worked out on first use, on whichever thread needs them first (the
-    saver, usually), once.
+    saver, usually), once. :meth:`blocks` goes the other way (a loader prepares the block
+    rows a load is merged with). Either form, once made, is kept.
 
     Attributes:
         voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
@@ -178,7 +179,7 @@ class ChunkCells:
         self._blocks: BoxBlocks | None = None
         self._box: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
         self._count = int(lo.shape[0])
-        self._lock: threading.Lock | None = None
+        self._lock = threading.Lock()
 
     @classmethod
     def from_blocks(
@@ -218,26 +219,39 @@ class ChunkCells:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held: the two arrays, or the block copies not yet turned into cells."""
+        """Bytes held: the two arrays and the block rows, whichever exist."""
         voxels, logodds, blocks = self._voxels, self._logodds, self._blocks
+        held = blocks.nbytes if blocks is not None else 0
         if voxels is not None and logodds is not None:
-            return int(voxels.nbytes + logodds.nbytes)
-        return blocks.nbytes if blocks is not None else 0
+            held += int(voxels.nbytes + logodds.nbytes)
+        return held
+
+    def blocks(self) -> BoxBlocks:
+        """The cells as block rows (made once, on first use)."""
+        blocks = self._blocks
+        if blocks is not None:
+            return blocks
+        with self._lock:
+            if self._blocks is None:
+                voxels, logodds = self._materialized_locked()
+                self._blocks = BoxBlocks.from_cells(voxels, logodds)
+            return self._blocks
 
     def _materialized(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         voxels, logodds = self._voxels, self._logodds
         if voxels is not None and logodds is not None:
             return voxels, logodds
-        assert self._lock is not None
         with self._lock:  # a saver and a loader may both ask first
-            if self._voxels is None or self._logodds is None:
-                assert self._blocks is not None
-                vox, values = self._blocks.cells()
-                vox.flags.writeable = False
-                values.flags.writeable = False
-                self._voxels, self._logodds = vox, values
-                self._blocks = None  # the cells replace the copies
-            return self._voxels, self._logodds
+            return self._materialized_locked()
+
+    def _materialized_locked(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+        if self._voxels is None or self._logodds is None:
+            assert self._blocks is not None
+            vox, values = self._blocks.cells()
+            vox.flags.writeable = False
+            values.flags.writeable = False
+            self._voxels, self._logodds = vox, values
+        return self._voxels, self._logodds
 
 
 @dataclass(frozen=True, slots=True)
@@ -681,6 +695,7 @@ class ChunkIO:
             cells = ChunkCells(vox[inside], decoded.logodds[inside])
         else:
             cells = ChunkCells(vox, decoded.logodds)
+        cells.blocks()  # the merge on the mapping thread then copies rows, not cells
         return LoadResult(key, cells, "disk", foreign_cells=foreign)
 
     def _quarantine_bad(self, key: ChunkKey, err: ChunkFormatError, reason: str) -> LoadResult:

@@ -728,8 +728,8 @@ class RollingOccupancyMap:
             return
         if result.source != "disk" or self._store is None or not self._store.adopt(result.key):
             return  # saved since the read (or served from our own snapshot): keep ours
-        if result.cells.voxels.shape[0]:
-            self._map.set_cells(result.cells.voxels, result.cells.logodds)
+        if len(result.cells):
+            self._map.set_blocks(result.cells.blocks())
         self._counters.folded_chunks += 1
 
     def _retry_failed_loads(self) -> None:
@@ -768,8 +768,8 @@ class RollingOccupancyMap:
         cells = result.cells if result.cells is not None else ChunkCells.empty()
         if result.source == "disk" and self._store is not None:
             self._store.adopt(key)  # a shared store: later saves merge against these cells
-        if cells.voxels.shape[0]:
-            self._map.set_cells(cells.voxels, cells.logodds)
+        if len(cells):
+            self._map.set_blocks(cells.blocks())
         # A chunk served from a pending or failed save may not be on disk yet.
         self._active[key] = result.source == "memory"
         self._counters.chunks_loaded += 1

@@ -26,7 +26,12 @@ def _sorted_cells(voxels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, n
 def test_a_frame_with_a_pose_maps_like_the_api_on_transformed_points() -> None:
     params = rolling_params(None, radius=2)
     poses = loop_poses(12)
-    with ServerCore(params) as core, RollingOccupancyMap(params) as direct:
+    # Deterministic: without a store, evicted chunks leave memory as fast as each scan's
+    # time budget allows, so two live maps may hold different deactivated chunks.
+    with (
+        ServerCore(params, deterministic=True) as core,
+        RollingOccupancyMap(params, deterministic=True) as direct,
+    ):
         for i, pose in enumerate(poses):
             points = sensor_points(pose, i)
             result = core.on_frame(Frame(points, "sensor", i, pose))

@@ -851,6 +851,104 @@ def set_cells(
 
 
 @njit(cache=True, nogil=True)
+def count_block_runs(voxels: np.ndarray) -> Int:
+    """Number of runs of consecutive cells of ``voxels`` (K, 3) that share a block."""
+    runs = 0
+    pbx = pby = pbz = np.int64(0)
+    for i in range(voxels.shape[0]):
+        bx = np.int64(voxels[i, 0]) >> 3
+        by = np.int64(voxels[i, 1]) >> 3
+        bz = np.int64(voxels[i, 2]) >> 3
+        if i == 0 or bx != pbx or by != pby or bz != pbz:
+            runs += 1
+            pbx, pby, pbz = bx, by, bz
+    return runs
+
+
+@njit(cache=True, nogil=True)
+def group_cells(
+    voxels: np.ndarray,
+    values: np.ndarray,
+    out_coords: np.ndarray,
+    out_logodds: np.ndarray,
+    out_mask: np.ndarray,
+) -> Int:
+    """One block row per run of ``count_block_runs``: coordinates, log-odds row, mask.
+
+    ``out_logodds`` (R, 512) and ``out_mask`` (R, 8) must be zero. Returns the cells set
+    (a voxel given twice in one run counts once; its last value wins).
+    """
+    j = -1
+    cells = 0
+    pbx = pby = pbz = np.int64(0)
+    for i in range(voxels.shape[0]):
+        x = np.int64(voxels[i, 0])
+        y = np.int64(voxels[i, 1])
+        z = np.int64(voxels[i, 2])
+        bx, by, bz = x >> 3, y >> 3, z >> 3
+        if j < 0 or bx != pbx or by != pby or bz != pbz:
+            j += 1
+            out_coords[j, 0] = bx
+            out_coords[j, 1] = by
+            out_coords[j, 2] = bz
+            pbx, pby, pbz = bx, by, bz
+        ci = _cell_index(x, y, z)
+        bit = np.uint64(1) << np.uint64(ci & 63)
+        if not (out_mask[j, ci >> 6] & bit):
+            out_mask[j, ci >> 6] |= bit
+            cells += 1
+        out_logodds[j, ci] = values[i]
+    return cells
+
+
+@njit(cache=True, nogil=True)
+def set_blocks(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    coords: np.ndarray,
+    values: np.ndarray,
+    cells_mask: np.ndarray,
+) -> None:
+    """Create or overwrite the cells of block rows (``set_cells`` a block at a time).
+
+    A block that does not exist yet takes the row as a whole (``values`` rows are zero
+    outside their mask); in an existing one only the masked cells are written. The caller
+    made room for ``len(coords)`` more blocks.
+
+    Args:
+        coords: (B, 3) int32 block coordinates; values (B, 512) int32; cells_mask (B, 8)
+            uint64.
+    """
+    for j in range(coords.shape[0]):
+        before = meta[META_BLOCKS]
+        b = _get_or_create_block(
+            table, block_coords, logodds, mask, touched, touched_scan, meta,
+            coords[j, 0], coords[j, 1], coords[j, 2],
+        )  # fmt: skip
+        if meta[META_BLOCKS] != before:  # a new, empty block: copy the row
+            for i in range(LEAF_CELLS):
+                logodds[b, i] = values[j, i]
+            for w in range(MASK_WORDS):
+                mask[b, w] = cells_mask[j, w]
+                meta[META_CELLS] += _popcount(cells_mask[j, w])
+            continue
+        for w in range(MASK_WORDS):
+            bits = cells_mask[j, w]
+            meta[META_CELLS] += _popcount(bits & ~mask[b, w])
+            mask[b, w] |= bits
+            while bits:
+                k = _lowest_bit_index(bits)
+                bits &= bits - np.uint64(1)
+                ci = w * 64 + k
+                logodds[b, ci] = values[j, ci]
+
+
+@njit(cache=True, nogil=True)
 def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
     """Write the voxels of the integer walk from ``a`` to ``b`` (``a`` included, ``b`` not).
 

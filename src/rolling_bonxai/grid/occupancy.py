@@ -26,7 +26,7 @@ from rolling_bonxai.grid.scan import (
     scan_endpoints,
     voxels_from_points,
 )
-from rolling_bonxai.grid.voxel_grid import VoxelGrid
+from rolling_bonxai.grid.voxel_grid import BoxBlocks, VoxelGrid
 
 __all__ = ["OccupancyMap", "OccupancyStats", "check_resolution"]
 
@@ -204,6 +204,10 @@ class OccupancyMap:
         if values.shape[0] != vox.shape[0]:
             raise ValueError(f"{vox.shape[0]} voxels but {values.shape[0]} log-odds values")
         self._grid.set_cells(vox, values)
+
+    def set_blocks(self, blocks: BoxBlocks) -> None:
+        """Create or overwrite the cells of block rows (a chunk loaded from disk)."""
+        self._grid.set_blocks(blocks)
 
     # -------------------------------------------------------------------- stats
     def stats(self, full: bool = False) -> OccupancyStats:

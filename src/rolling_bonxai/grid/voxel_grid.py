@@ -102,12 +102,37 @@ class BoxBlocks:
         """Bytes held by the copies."""
         return int(self.coords.nbytes + self.logodds.nbytes + self.mask.nbytes)
 
+    @classmethod
+    def from_cells(cls, voxels: NDArray[np.int32], values: NDArray[np.int32]) -> BoxBlocks:
+        """The block rows of (K, 3) int32 ``voxels`` with (K,) int32 ``values``.
+
+        Blocks come in the order the cells first reach them when the cells are grouped by
+        block (a file's or ``take_box``'s order); other orders are grouped by sorting first.
+        """
+        voxels = np.ascontiguousarray(voxels, dtype=np.int32)
+        values = np.ascontiguousarray(values, dtype=np.int32)
+        blocks = _grouped(voxels, values)
+        if np.unique(blocks.coords, axis=0).shape[0] == blocks.coords.shape[0]:
+            return blocks
+        order = np.lexsort(tuple((voxels >> 3).T[::-1]))
+        return _grouped(np.ascontiguousarray(voxels[order]), np.ascontiguousarray(values[order]))
+
     def cells(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         """The cells, as :meth:`VoxelGrid.take_box` returns them: (K, 3) voxels, (K,) values."""
         voxels = np.zeros((self.cell_count, 3), dtype=np.int32)
         values = np.zeros(self.cell_count, dtype=np.int32)
         k.cells_of_blocks(self.coords, self.logodds, self.mask, voxels, values)
         return voxels, values
+
+
+def _grouped(voxels: NDArray[np.int32], values: NDArray[np.int32]) -> BoxBlocks:
+    """One block row per run of consecutive cells in one block."""
+    runs = int(k.count_block_runs(voxels))
+    coords = np.zeros((runs, 3), dtype=np.int32)
+    logodds = np.zeros((runs, k.LEAF_CELLS), dtype=np.int32)
+    mask = np.zeros((runs, k.MASK_WORDS), dtype=np.uint64)
+    cells = int(k.group_cells(voxels, values, coords, logodds, mask)) if runs else 0
+    return BoxBlocks(coords, logodds, mask, cells)
 
 
 class VoxelGrid:
@@ -295,6 +320,17 @@ class VoxelGrid:
         progress = np.zeros(1, dtype=np.int64)
         while not k.set_cells(*self.kernel_arrays, voxels, values, progress):
             self.grow(max(64, _blocks_spanned(voxels[int(progress[0]) :])))
+
+    def set_blocks(self, blocks: BoxBlocks) -> None:
+        """Create or overwrite the cells of ``blocks``.
+
+        The same as :meth:`set_cells` of their cells, with a row copy per new block instead
+        of a lookup per cell.
+        """
+        if not blocks.coords.shape[0]:
+            return
+        self.grow(blocks.coords.shape[0])
+        k.set_blocks(*self.kernel_arrays, blocks.coords, blocks.logodds, blocks.mask)
 
     def take_box(
         self, lo: NDArray[np.int64], hi: NDArray[np.int64], *, remove: bool

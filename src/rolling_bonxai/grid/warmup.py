@@ -12,6 +12,7 @@ from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.grid.rays import ray_voxels
 from rolling_bonxai.grid.scan import _PARALLEL_MIN_RAYS, ChunkFilter
+from rolling_bonxai.grid.voxel_grid import BoxBlocks
 
 __all__ = ["warmup"]
 
@@ -56,7 +57,10 @@ def warmup() -> None:
         _kernels.count_outside_box(v, np.zeros(3, np.int64), np.full(3, 4, np.int64))
         for data in (encode_cells(v, x, 0.5), bytearray(encode_cells(v[::-1], x[::-1], 0.5))):
             decode_cells(data)
+    for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
+        occupancy.set_blocks(BoxBlocks.from_cells(v, x))  # a load's merge
     lo, hi = np.array([-4, -4, -4]), np.array([4, 4, 4])
+    occupancy.grid.copy_box(lo, hi).cells()  # an eviction, and its saver
     occupancy.grid.take_box(lo, hi, remove=False)
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)

@@ -78,21 +78,18 @@ def test_set_cells_interrupted_inside_growth_keeps_grid_sound() -> None:
         assert exists.all() and np.array_equal(got, values)
 
 
-def test_large_grids_grow_inside_one_reservation_without_copying() -> None:
+def test_grids_grow_inside_one_reservation_without_copying() -> None:
     rng = np.random.default_rng(3)
     voxels = random_voxels(rng, 40_000) * 8  # one block per cell
     values = rng.integers(-3_000_000, 3_000_000, 40_000, dtype=np.int32)
-    grid, small = VoxelGrid(initial_blocks=8), VoxelGrid(initial_blocks=8)
-    small.set_cells(voxels[:500], values[:500])
-    assert small._storage.room is None  # a few blocks: plain arrays, no reservation
-    grid.set_cells(voxels[:9000], values[:9000])  # past 8192 blocks: moved into a reservation
-    room = grid._storage.room
-    assert room is not None and room[0].shape[0] >= 9000
-    capacity = grid._arrays.capacity
-    logodds = grid._arrays.logodds
-    grid.set_cells(voxels[9000:], values[9000:])  # grows again, inside the same reservation
-    assert grid._storage.room is room and grid._arrays.capacity > capacity
-    assert np.shares_memory(grid._arrays.logodds, logodds)  # a longer view, nothing copied
+    grid = VoxelGrid(initial_blocks=8)
+    room = grid._storage.room  # reserved from the start
+    assert room is not None and room[0].shape[0] >= 40_000
+    for part in (slice(0, 500), slice(500, 9000), slice(9000, None)):
+        capacity, logodds = grid._arrays.capacity, grid._arrays.logodds
+        grid.set_cells(voxels[part], values[part])  # grows, inside the same reservation
+        assert grid._storage.room is room and grid._arrays.capacity > capacity
+        assert np.shares_memory(grid._arrays.logodds, logodds)  # a longer view, no copy
     assert_sound(grid)
     got, exists = grid.lookup(voxels)
     assert exists.all() and np.array_equal(got, values)

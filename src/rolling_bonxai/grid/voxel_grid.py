@@ -8,14 +8,14 @@ slot with the block's bookkeeping.
 The kernels are in ``_kernels.py``; this class owns the arrays, grows them and checks the
 arguments once.
 
-Small grids grow by copying into arrays four times larger. Once a grid needs
-``_RESERVE_MIN_BLOCKS`` blocks its per-block arrays move, with one last copy, into reserved
-virtual memory (``_reserve.py``) big enough for a map that fills half the RAM; from then on
-a growth is a longer view of the same memory: nothing is copied and only rows that are
-written become resident. Every growth builds its new arrays first and swaps them in with
-one attribute assignment of a ``_Storage`` tuple, so an exception (a ``KeyboardInterrupt``,
-``MemoryError``) at any point of a growth leaves either the old arrays or the new ones,
-never a mix of sizes.
+A grid's per-block arrays are views of reserved virtual memory (``_reserve.py``) big enough
+for a map that fills half the RAM: a growth is a longer view of the same memory, nothing is
+copied and only rows that are written become resident. Where the reservation is refused
+the grid grows by copying into arrays four times larger, and tries to reserve again once
+it needs ``_RESERVE_MIN_BLOCKS`` blocks. Every growth builds its new arrays first and swaps
+them in with one attribute assignment of a ``_Storage`` tuple, so an exception (a
+``KeyboardInterrupt``, ``MemoryError``) at any point of a growth leaves either the old
+arrays or the new ones, never a mix of sizes.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ thread's touched), two scan stamps and scan-list slots, the block coordinate."""
 
 _INITIAL_BLOCKS = 64
 _GROWTH = 4  # spare capacity stays untouched zero pages, so a large factor is cheap
-_RESERVE_MIN_BLOCKS = 8192  # below this a growth copies a few MB: no reservation needed
+_RESERVE_MIN_BLOCKS = 8192  # a grid without a reservation tries again from this size on
 _RESERVE_MAX_BYTES = 16 << 30  # a reservation covers min(RAM / 2, this) of blocks
 _Scalar = TypeVar("_Scalar", bound=np.generic)
 
@@ -155,7 +155,12 @@ class VoxelGrid:
             shadow_scan=np.zeros(capacity, dtype=np.int64),
             shadow_blocks=np.zeros(capacity, dtype=np.int32),
         )
-        self._storage = _Storage(arrays, None)
+        room = _reserve_like(arrays[1:], capacity)
+        if room is None:  # refused: plain arrays, grown by copying
+            self._storage = _Storage(arrays, None)
+        else:
+            views = (r[:capacity] for r in room)
+            self._storage = _Storage(_GridArrays._make((arrays.table, *views)), room)
         self._meta = np.zeros(2, dtype=np.int64)
 
     @property

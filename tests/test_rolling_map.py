@@ -128,12 +128,13 @@ def test_rays_update_loaded_chunks_even_when_the_endpoint_chunk_is_not_loaded() 
     seeds=st.lists(st.integers(0, 10_000), min_size=1, max_size=3),
     radius=st.integers(0, 1),
     sensor=st.tuples(*[st.floats(-1.5, 1.5)] * 3),
+    chunk_size=st.sampled_from([0.8, 1.6]),  # chunk edges inside blocks / on block edges
 )
 def test_rolling_update_equals_the_single_map_restricted_to_active_chunks(
-    seeds: list[int], radius: int, sensor: tuple[float, float, float]
+    seeds: list[int], radius: int, sensor: tuple[float, float, float], chunk_size: float
 ) -> None:
     # Hits win across chunk borders and every voxel lives in one chunk (A4, A6, D5, D8).
-    params = rolling_params(None, radius=radius, chunk_size=0.8)
+    params = rolling_params(None, radius=radius, chunk_size=chunk_size)
     single = OccupancyMap(params.occupancy.resolution, occupancy_options(params))
     with RollingOccupancyMap(params) as rm:
         origin = np.array(sensor)

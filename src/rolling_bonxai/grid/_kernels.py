@@ -510,6 +510,10 @@ def _mark_rays_range(
     c_active = False
     d0 = d1 = d2 = 0
     visited = np.int64(0)
+    # Chunks whose edges fall on block edges (a multiple of 8 voxels, the usual case) are
+    # tested once per block the ray enters instead of at every voxel.
+    per_block_filter = use_filter and chunk_n % 8 == 0 and chunk_offset % 8 == 0
+    per_voxel_filter = use_filter and not per_block_filter
     for i in range(start, stop):
         if ray_todo[i] == RAY_SKIP:
             continue
@@ -539,12 +543,13 @@ def _mark_rays_range(
         b: Int = -1
         ray_visited = np.int64(0)
         complete = True
+        block_inactive = False  # the current block lies in an inactive chunk (per block)
         for step in range(n_steps):
             if step > 0:
                 x, y, z, ex_err, ey_err, ez_err = _ray_step(
                     x, y, z, ex_err, ey_err, ez_err, dx, dy, dz, sx, sy, sz, n_steps
                 )
-            if use_filter:
+            if per_voxel_filter:
                 if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
                     clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
                         x, y, z, chunk_n, chunk_offset, active, lut_lo
@@ -556,6 +561,18 @@ def _mark_rays_range(
             by = y >> 3
             bz = z >> 3
             if bx != cbx or by != cby or bz != cbz:
+                cbx = bx
+                cby = by
+                cbz = bz
+                if per_block_filter:
+                    if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
+                        clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                            x, y, z, chunk_n, chunk_offset, active, lut_lo
+                        )
+                        chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
+                    block_inactive = not c_active
+                    if block_inactive:
+                        continue
                 if create:
                     b = _get_or_create_block(
                         table, block_coords, logodds, mask, target, target_scan, meta,
@@ -566,9 +583,6 @@ def _mark_rays_range(
                     if b < 0:
                         complete = False
                         break
-                cbx = bx
-                cby = by
-                cbz = bz
                 if target_scan[b] != scan_id:
                     for w in range(MASK_WORDS):
                         target[b, w] = 0
@@ -576,6 +590,8 @@ def _mark_rays_range(
                     target_scan[b] = scan_id
                     target_blocks[target_count[0]] = b
                     target_count[0] += 1
+            elif block_inactive:
+                continue
             ray_visited += 1
             ci = _cell_index(x, y, z)
             word = ci >> 6

@@ -1,4 +1,4 @@
-"""Box kernels (``count_box_cells``, ``remove_box``, ``copy_box_blocks``; compiled and
+"""Box kernels (``count_box_cells``, ``remove_box``, ``copy_blocks``; compiled and
 ``.py_func``) against a dict model and against ``take_box``."""
 
 from __future__ import annotations
@@ -121,7 +121,7 @@ def test_copied_blocks_give_take_box_cells_in_its_order(
 ) -> None:
     """What an eviction hands the saver (block copies) turns into exactly the cells and the
     order ``take_box`` gives, for aligned, cutting, empty and oversized boxes."""
-    for name in ("count_box_blocks", "copy_box_blocks", "cells_of_blocks"):
+    for name in ("box_blocks_in_file_order", "copy_blocks", "cells_of_blocks", "take_box_ordered"):
         monkeypatch.setattr(_kernels, name, kernel(name, compiled))
     grid, model = filled_grid(11)
     for lo, hi in BOXES:

@@ -996,6 +996,93 @@ def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
 
 
 @njit(cache=True, nogil=True)
+def box_blocks_in_file_order(
+    table: np.ndarray, block_coords: np.ndarray, meta: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """Indices of the existing blocks that intersect the voxel box [lo, hi), in file order.
+
+    Bonxai's order: 32^3 roots lexicographically by (x, y, z), then the inner index
+    ascending. Blocks are found through the hash table (cost ~ blocks in the box, not in
+    the grid).
+    """
+    span = 1
+    for axis in range(3):
+        span *= ((hi[axis] - 1) >> 3) - (lo[axis] >> 3) + 1
+    order = np.zeros(min(span, meta[META_BLOCKS]), dtype=np.int64)
+    n = 0
+    for rx in range(lo[0] >> 5, ((hi[0] - 1) >> 5) + 1):
+        for ry in range(lo[1] >> 5, ((hi[1] - 1) >> 5) + 1):
+            for rz in range(lo[2] >> 5, ((hi[2] - 1) >> 5) + 1):
+                for inner in range(64):
+                    bx = rx * 4 + (inner & 3)
+                    by = ry * 4 + ((inner >> 2) & 3)
+                    bz = rz * 4 + (inner >> 4)
+                    x0, y0, z0 = bx << 3, by << 3, bz << 3
+                    if x0 + 8 <= lo[0] or x0 >= hi[0] or y0 + 8 <= lo[1] or y0 >= hi[1]:
+                        continue
+                    if z0 + 8 <= lo[2] or z0 >= hi[2]:
+                        continue
+                    b = _find_block(table, block_coords, bx, by, bz)
+                    if b >= 0:
+                        order[n] = b
+                        n += 1
+    return order[:n]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mask_in_box(
+    word: np.uint64, w: Int, x0: Int, y0: Int, z0: Int, box: tuple[Int, Int, Int, Int, Int, Int]
+) -> np.uint64:
+    """The bits of mask word ``w`` of the block at (x0, y0, z0) whose cells lie in ``box``."""
+    rest = word
+    while rest:
+        k = _lowest_bit_index(rest)
+        bit = np.uint64(1) << np.uint64(k)
+        rest ^= bit
+        ci = w * 64 + k
+        if not _in_box(x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box):
+            word ^= bit
+    return word
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _emit_cells(
+    word: np.uint64,
+    w: Int,
+    x0: Int,
+    y0: Int,
+    z0: Int,
+    logodds: np.ndarray,
+    row: Int,
+    out_voxels: np.ndarray,
+    out_logodds: np.ndarray,
+    count: Int,
+) -> Int:
+    """Write the cells of mask word ``w`` of the block at (x0, y0, z0), bits ascending.
+
+    Log-odds come from ``logodds[row]``; output rows from ``count`` on. Returns the next row.
+    """
+    while word:
+        k = _lowest_bit_index(word)
+        word &= word - np.uint64(1)
+        ci = w * 64 + k
+        out_voxels[count, 0] = x0 + (ci & 7)
+        out_voxels[count, 1] = y0 + ((ci >> 3) & 7)
+        out_voxels[count, 2] = z0 + (ci >> 6)
+        out_logodds[count] = logodds[row, ci]
+        count += 1
+    return count
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_inside(x0: Int, y0: Int, z0: Int, box: tuple[Int, Int, Int, Int, Int, Int]) -> Any:
+    """Whether the whole block at (x0, y0, z0) lies in ``box``."""
+    return (x0 >= box[0] and x0 + 8 <= box[3] and y0 >= box[1] and y0 + 8 <= box[4]) and (
+        z0 >= box[2] and z0 + 8 <= box[5]
+    )
+
+
+@njit(cache=True, nogil=True)
 def take_box_ordered(
     table: np.ndarray,
     block_coords: np.ndarray,
@@ -1012,9 +1099,8 @@ def take_box_ordered(
 ) -> Int:
     """Collect (and optionally delete) the cells in the voxel box [lo, hi) in Bonxai file order.
 
-    Blocks are found through the hash table (cost ~ blocks in the box, not in the grid).
-    Order: 32^3 roots lexicographically by (x, y, z), then inner index ascending, then
-    leaf index ascending, which is the order the Bonxai writer emits.
+    Order: the blocks of ``box_blocks_in_file_order``, then leaf index ascending, which is
+    the order the Bonxai writer emits.
 
     Args:
         lo, hi: (3,) int64 half-open voxel box.
@@ -1026,72 +1112,32 @@ def take_box_ordered(
         The number of cells written.
     """
     box = _box(lo, hi)
-    count = 0
-    r_lo0, r_lo1, r_lo2 = lo[0] >> 5, lo[1] >> 5, lo[2] >> 5
-    r_hi0, r_hi1, r_hi2 = (hi[0] - 1) >> 5, (hi[1] - 1) >> 5, (hi[2] - 1) >> 5
-    n_remove = 0
-    empty = np.zeros(64, dtype=np.int64)
-    for rx in range(r_lo0, r_hi0 + 1):
-        for ry in range(r_lo1, r_hi1 + 1):
-            for rz in range(r_lo2, r_hi2 + 1):
-                n_remove = 0
-                for inner in range(64):
-                    bx = rx * 4 + (inner & 3)
-                    by = ry * 4 + ((inner >> 2) & 3)
-                    bz = rz * 4 + (inner >> 4)
-                    x0, y0, z0 = bx << 3, by << 3, bz << 3
-                    if x0 + 8 <= lo[0] or x0 >= hi[0] or y0 + 8 <= lo[1] or y0 >= hi[1]:
-                        continue
-                    if z0 + 8 <= lo[2] or z0 >= hi[2]:
-                        continue
-                    b = _find_block(table, block_coords, bx, by, bz)
-                    if b < 0:
-                        continue
-                    inside = (
-                        x0 >= lo[0] and x0 + 8 <= hi[0] and y0 >= lo[1] and y0 + 8 <= hi[1]
-                    ) and (z0 >= lo[2] and z0 + 8 <= hi[2])
-                    any_left = False
-                    removed = 0
-                    for w in range(MASK_WORDS):
-                        word = mask[b, w]
-                        if word == 0:
-                            continue
-                        keep = np.uint64(0)
-                        while word:
-                            k = _lowest_bit_index(word)
-                            bit = np.uint64(1) << np.uint64(k)
-                            word ^= bit
-                            ci = w * 64 + k
-                            x = x0 + (ci & 7)
-                            y = y0 + ((ci >> 3) & 7)
-                            z = z0 + (ci >> 6)
-                            if not inside and not _in_box(x, y, z, box):
-                                keep |= bit
-                                continue
-                            out_voxels[count, 0] = x
-                            out_voxels[count, 1] = y
-                            out_voxels[count, 2] = z
-                            out_logodds[count] = logodds[b, ci]
-                            count += 1
-                            removed += 1
-                        if remove:
-                            mask[b, w] = keep
-                        if keep:
-                            any_left = True
-                    if remove:
-                        meta[META_CELLS] -= removed
-                        if not any_left:
-                            empty[n_remove] = b
-                            n_remove += 1
-                if remove and n_remove:
-                    # Blocks of one root; remove the highest index first, so the block moved
-                    # into a hole is never one still to be removed.
-                    order = np.sort(empty[:n_remove])
-                    for j in range(n_remove - 1, -1, -1):
-                        _remove_block(
-                            table, block_coords, logodds, mask, touched, touched_scan, meta,
-                            order[j],
-                        )  # fmt: skip
+    order = box_blocks_in_file_order(table, block_coords, meta, lo, hi)
+    emptied = np.zeros(order.shape[0], dtype=np.int64)
+    n_emptied = 0
+    count: Int = 0
+    for b in order:
+        x0 = np.int64(block_coords[b, 0]) << 3
+        y0 = np.int64(block_coords[b, 1]) << 3
+        z0 = np.int64(block_coords[b, 2]) << 3
+        inside = _block_inside(x0, y0, z0, box)
+        any_left = False
+        for w in range(MASK_WORDS):
+            word = mask[b, w]
+            taken = np.uint64(word if inside else _mask_in_box(word, w, x0, y0, z0, box))
+            count = _emit_cells(taken, w, x0, y0, z0, logodds, b, out_voxels, out_logodds, count)
+            if remove:
+                meta[META_CELLS] -= _popcount(taken)
+                mask[b, w] = word ^ taken
+                if word ^ taken:
+                    any_left = True
+        if remove and not any_left:
+            emptied[n_emptied] = b
+            n_emptied += 1
+    # Highest index first: the last block, moved into each hole, is never one still to go.
+    emptied = np.sort(emptied[:n_emptied])
+    for j in range(n_emptied - 1, -1, -1):
+        _remove_block(table, block_coords, logodds, mask, touched, touched_scan, meta, emptied[j])
     return count
 
 
@@ -1115,9 +1161,7 @@ def _box_block_cells(
     remove: bool,
 ) -> Int:
     """Cells of block ``b`` (lowest voxel x0, y0, z0) inside ``box``; ``remove`` clears them."""
-    inside = (x0 >= box[0] and x0 + 8 <= box[3] and y0 >= box[1] and y0 + 8 <= box[4]) and (
-        z0 >= box[2] and z0 + 8 <= box[5]
-    )
+    inside = _block_inside(x0, y0, z0, box)
     found = 0
     for w in range(MASK_WORDS):
         word = mask[b, w]
@@ -1162,41 +1206,25 @@ def count_box_cells(
 
 
 @njit(cache=True, nogil=True)
-def count_box_blocks(
-    table: np.ndarray, block_coords: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> Int:
-    """Number of existing blocks that intersect the half-open voxel box [lo, hi)."""
-    box = _box(lo, hi)
-    count = 0
-    for bx in range(box[0] >> 3, ((box[3] - 1) >> 3) + 1):
-        for by in range(box[1] >> 3, ((box[4] - 1) >> 3) + 1):
-            for bz in range(box[2] >> 3, ((box[5] - 1) >> 3) + 1):
-                if _find_block(table, block_coords, bx, by, bz) >= 0:
-                    count += 1
-    return count
-
-
-@njit(cache=True, nogil=True)
-def copy_box_blocks(
-    table: np.ndarray,
+def copy_blocks(
     block_coords: np.ndarray,
     logodds: np.ndarray,
     mask: np.ndarray,
+    order: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
     out_coords: np.ndarray,
     out_logodds: np.ndarray,
     out_mask: np.ndarray,
 ) -> Int:
-    """Copy the blocks that intersect the voxel box [lo, hi), in Bonxai file order.
+    """Copy blocks ``order`` (from ``box_blocks_in_file_order``), masks cut to [lo, hi).
 
-    The order is ``take_box_ordered``'s (32^3 roots by (x, y, z), then inner index), and
-    each copied mask keeps only the cells inside the box, so ``cells_of_blocks`` on the
-    copies yields exactly the cells ``take_box_ordered`` would, in the same order. A row
-    copy per block instead of four writes per cell: cheap enough for the mapping thread.
+    ``cells_of_blocks`` on the copies yields exactly the cells ``take_box_ordered`` would,
+    in the same order: a row copy per block instead of four writes per cell, cheap enough
+    for the mapping thread.
 
     Args:
-        out_coords: (B, 3) int32 block coordinates; B from ``count_box_blocks``.
+        out_coords: (B, 3) int32 block coordinates, B = len(order).
         out_logodds: (B, 512) int32.
         out_mask: (B, 8) uint64.
 
@@ -1204,47 +1232,21 @@ def copy_box_blocks(
         The number of cells in the copied masks.
     """
     box = _box(lo, hi)
-    n = 0
     cells = 0
-    for rx in range(lo[0] >> 5, ((hi[0] - 1) >> 5) + 1):
-        for ry in range(lo[1] >> 5, ((hi[1] - 1) >> 5) + 1):
-            for rz in range(lo[2] >> 5, ((hi[2] - 1) >> 5) + 1):
-                for inner in range(64):
-                    bx = rx * 4 + (inner & 3)
-                    by = ry * 4 + ((inner >> 2) & 3)
-                    bz = rz * 4 + (inner >> 4)
-                    x0, y0, z0 = bx << 3, by << 3, bz << 3
-                    if x0 + 8 <= lo[0] or x0 >= hi[0] or y0 + 8 <= lo[1] or y0 >= hi[1]:
-                        continue
-                    if z0 + 8 <= lo[2] or z0 >= hi[2]:
-                        continue
-                    b = _find_block(table, block_coords, bx, by, bz)
-                    if b < 0:
-                        continue
-                    inside = (
-                        x0 >= lo[0] and x0 + 8 <= hi[0] and y0 >= lo[1] and y0 + 8 <= hi[1]
-                    ) and (z0 >= lo[2] and z0 + 8 <= hi[2])
-                    out_coords[n, 0] = bx
-                    out_coords[n, 1] = by
-                    out_coords[n, 2] = bz
-                    for w in range(MASK_WORDS):
-                        word = mask[b, w]
-                        if not inside:
-                            rest = word
-                            while rest:
-                                k = _lowest_bit_index(rest)
-                                bit = np.uint64(1) << np.uint64(k)
-                                rest ^= bit
-                                ci = w * 64 + k
-                                if not _in_box(
-                                    x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box
-                                ):
-                                    word ^= bit
-                        out_mask[n, w] = word
-                        cells += _popcount(word)
-                    for i in range(LEAF_CELLS):
-                        out_logodds[n, i] = logodds[b, i]
-                    n += 1
+    for j in range(order.shape[0]):
+        b = order[j]
+        for axis in range(3):
+            out_coords[j, axis] = block_coords[b, axis]
+        x0 = np.int64(block_coords[b, 0]) << 3
+        y0 = np.int64(block_coords[b, 1]) << 3
+        z0 = np.int64(block_coords[b, 2]) << 3
+        inside = _block_inside(x0, y0, z0, box)
+        for w in range(MASK_WORDS):
+            word = np.uint64(mask[b, w] if inside else _mask_in_box(mask[b, w], w, x0, y0, z0, box))
+            out_mask[j, w] = word
+            cells += _popcount(word)
+        for i in range(LEAF_CELLS):
+            out_logodds[j, i] = logodds[b, i]
     return cells
 
 
@@ -1265,22 +1267,15 @@ def cells_of_blocks(
     Returns:
         The number of cells written.
     """
-    count = 0
+    count: Int = 0
     for j in range(block_coords.shape[0]):
         x0 = np.int64(block_coords[j, 0]) << 3
         y0 = np.int64(block_coords[j, 1]) << 3
         z0 = np.int64(block_coords[j, 2]) << 3
         for w in range(MASK_WORDS):
-            word = mask[j, w]
-            while word:
-                k = _lowest_bit_index(word)
-                word &= word - np.uint64(1)
-                ci = w * 64 + k
-                out_voxels[count, 0] = x0 + (ci & 7)
-                out_voxels[count, 1] = y0 + ((ci >> 3) & 7)
-                out_voxels[count, 2] = z0 + (ci >> 6)
-                out_logodds[count] = logodds[j, ci]
-                count += 1
+            count = _emit_cells(
+                mask[j, w], w, x0, y0, z0, logodds, j, out_voxels, out_logodds, count
+            )
     return count
 
 

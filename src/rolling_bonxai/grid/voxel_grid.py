@@ -372,25 +372,18 @@ class VoxelGrid:
         box_lo = np.asarray(lo, dtype=np.int64)
         box_hi = np.asarray(hi, dtype=np.int64)
         a = self._arrays
-        count = 0
+        order = np.zeros(0, dtype=np.int64)
         if self.block_count and np.all(box_hi > box_lo):
-            count = int(k.count_box_blocks(a.table, a.block_coords, box_lo, box_hi))
+            order = k.box_blocks_in_file_order(a.table, a.block_coords, self._meta, box_lo, box_hi)
+        count = order.shape[0]
         coords = np.zeros((count, 3), dtype=np.int32)
         logodds = np.zeros((count, k.LEAF_CELLS), dtype=np.int32)
         mask = np.zeros((count, k.MASK_WORDS), dtype=np.uint64)
         cells = 0
         if count:
             cells = int(
-                k.copy_box_blocks(
-                    a.table,
-                    a.block_coords,
-                    a.logodds,
-                    a.mask,
-                    box_lo,
-                    box_hi,
-                    coords,
-                    logodds,
-                    mask,
+                k.copy_blocks(
+                    a.block_coords, a.logodds, a.mask, order, box_lo, box_hi, coords, logodds, mask
                 )
             )
         return BoxBlocks(coords, logodds, mask, cells)

@@ -138,6 +138,17 @@ SCENARIOS = {
 }
 
 
+def _map(root: Path, target: str) -> RollingOccupancyMap:
+    """The map of a scenario; for evictions one whose scans take their whole share.
+
+    Deterministic mode has no eviction time budget, so every run executes the same
+    bytecodes of ``_drain_evictions`` (a live map may take fewer chunks when a scan runs
+    long, and the step counted in one run would not exist in the next). The load scenario
+    needs a live map (its loads must wait, unmerged) and merges them without a budget.
+    """
+    return RollingOccupancyMap(rolling_params(root), deterministic=target == "_drain_evictions")
+
+
 def _run(root: Path, target: str, step: int) -> bool:
     """Prefix; the target step with an exception at its ``step``-th bytecode; redo; close.
 
@@ -145,7 +156,7 @@ def _run(root: Path, target: str, step: int) -> bool:
     store must equal a clean run's. Returns whether the injection fired.
     """
     prefix, action = SCENARIOS[target]
-    with RollingOccupancyMap(rolling_params(root)) as rm:
+    with _map(root, target) as rm:
         prefix(rm)
         if step < 0:
             action(rm)
@@ -172,7 +183,7 @@ def _run(root: Path, target: str, step: int) -> bool:
 def _check_every_step(root: Path, target: str, *, every_round: bool) -> None:
     prefix, action = SCENARIOS[target]
     function = getattr(RollingOccupancyMap, target)
-    with RollingOccupancyMap(rolling_params(root / "count")) as rm:
+    with _map(root / "count", target) as rm:
         prefix(rm)
         if every_round:
             steps = list(range(count_steps([function], lambda: action(rm))))

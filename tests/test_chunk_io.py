@@ -206,8 +206,7 @@ def test_block_copies_save_the_same_file_and_become_cells_once(
     io.submit_save(key, eager)
     assert io.flush(timeout_s=WAIT_S)
     assert _file_store(io).read(key, 0) == lazy_file
-    made = lazy.voxels.nbytes + lazy.logodds.nbytes
-    assert lazy.nbytes == lazy.blocks().nbytes + made  # the saver made the cells
+    assert lazy.nbytes == lazy.voxels.nbytes + lazy.logodds.nbytes  # cells replaced copies
     assert lazy.voxels is lazy.voxels and not lazy.voxels.flags.writeable
     assert_same(lazy, eager)
     twin = VoxelGrid()

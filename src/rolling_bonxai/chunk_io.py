@@ -94,7 +94,7 @@ MAX_RETRY_PAUSE_S = 30.0
 # ---------------------------------------------------------------------------------------------
 
 
-_WORKER_NICENESS = 19
+_WORKER_NICENESS = 5
 
 
 def _yield_to_mapping_thread() -> None:
@@ -153,8 +153,8 @@ class ChunkCells:
 
     :meth:`from_blocks` builds one from block copies instead (what an eviction hands over):
     the cells are then worked out on first use, on whichever thread needs them first (the
-    saver, usually), once. :meth:`blocks` goes the other way (a loader prepares the block
-    rows a load is merged with). Either form, once made, is kept.
+    saver, usually), once, and then replace the copies. :meth:`blocks` goes the other way
+    (a loader prepares the block rows a load is merged with) and keeps both.
 
     Attributes:
         voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
@@ -251,6 +251,9 @@ class ChunkCells:
             vox.flags.writeable = False
             values.flags.writeable = False
             self._voxels, self._logodds = vox, values
+            # The cells replace the copies: a snapshot waiting in the save queue holds one
+            # form only (block rows of a sparse chunk are far larger than its cells).
+            self._blocks = None
         return self._voxels, self._logodds
 
 

@@ -81,6 +81,7 @@ _DB_RETRY_S = 0.5  # first pause before a failed save to a database is retried (
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 _EVICTION_SHARE = 0.5  # time for evictions per scan, as a share of the update time
+_FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
 DETERMINISTIC_READ_TIMEOUT_S = 30.0
@@ -991,8 +992,15 @@ class RollingOccupancyMap:
                 return True
             self._io.retry_failed_saves()
             ok = self._io.flush(timeout_s)
-            with self._writing():
-                self._merge_finished_loads(math.inf)
+            for _ in range(_FLUSH_ROUNDS):
+                # A load served from a snapshot that was still being saved comes in dirty
+                # (it may not have been on disk yet): save it too, so none is left dirty.
+                with self._writing():
+                    self._merge_finished_loads(math.inf)
+                    if not any(self._active.values()):
+                        break
+                    self._submit_dirty()
+                ok = self._io.flush(timeout_s) and ok
         return ok
 
     def _submit_dirty(self) -> dict[ChunkKey, Exception]:

@@ -607,6 +607,128 @@ def _mark_rays_range(
     return stop, visited
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _next_edge_step(
+    p: Int, o: Int, s: Int, d: Int, n_steps: Int, chunk_n: Int, chunk_offset: Int
+) -> Int:
+    """First step of the ray walk at which one axis leaves the block (or chunk) of ``p``.
+
+    The walk of ``_ray_step`` has a closed form: after ``t`` steps an axis with offset
+    ``d`` (of ``n_steps`` on the major axis) has moved ``floor((2 t d + n) / 2n)`` voxels,
+    so the axis first reaches ``K`` voxels from the origin ``o`` at step
+    ``ceil((2K - 1) n / 2d)``. ``chunk_n > 0`` adds the chunk edges (offset ``chunk_offset``)
+    to the block edges. Returns ``n_steps`` when the axis never moves again.
+    """
+    if d == 0:
+        return n_steps
+    if s > 0:
+        edge = ((p >> 3) + 1) << 3
+        if chunk_n > 0:
+            edge = min(edge, ((p + chunk_offset) // chunk_n + 1) * chunk_n - chunk_offset)
+        moves = edge - o
+    else:
+        edge = (p >> 3) << 3
+        if chunk_n > 0:
+            edge = max(edge, ((p + chunk_offset) // chunk_n) * chunk_n - chunk_offset)
+        moves = o - (edge - 1)
+    if moves > d:
+        return n_steps
+    return ((2 * moves - 1) * n_steps + 2 * d - 1) // (2 * d)
+
+
+@njit(cache=True, nogil=True)
+def create_ray_blocks(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    endpoints: np.ndarray,
+    origin: np.ndarray,
+    ray_todo: np.ndarray,
+    start: Int,
+    chunk_n: Int,
+    chunk_offset: Int,
+    active: np.ndarray,
+    lut_lo: np.ndarray,
+) -> Int:
+    """Create the missing blocks of the ``RAY_CAST`` rays from ``start`` on, in ray order.
+
+    Creates exactly the blocks, in exactly the order, that the serial pass of
+    ``_mark_rays_range`` would (a ray's blocks in walk order, skipping voxels of inactive
+    chunks), but walks from block edge to block edge (and chunk edge to chunk edge) instead
+    of voxel by voxel. Marks nothing: the rays stay ``RAY_CAST`` for a marking pass.
+
+    Returns:
+        The ray it stopped at when the worst case of a ray did not fit the capacity (grow,
+        call again from there), else ``endpoints.shape[0]``.
+    """
+    use_filter = chunk_n > 0
+    per_voxel_filter = use_filter and not (chunk_n % 8 == 0 and chunk_offset % 8 == 0)
+    edge_n = chunk_n if per_voxel_filter else 0
+    ox = np.int64(origin[0])
+    oy = np.int64(origin[1])
+    oz = np.int64(origin[2])
+    clo0 = clo1 = clo2 = np.int64(1)
+    chi0 = chi1 = chi2 = np.int64(0)
+    c_active = True
+    n_end = endpoints.shape[0]
+    for i in range(start, n_end):
+        if ray_todo[i] == RAY_SKIP:
+            continue
+        dx = np.int64(endpoints[i, 0]) - ox
+        dy = np.int64(endpoints[i, 1]) - oy
+        dz = np.int64(endpoints[i, 2]) - oz
+        sx = np.int64(1) if dx >= 0 else np.int64(-1)
+        sy = np.int64(1) if dy >= 0 else np.int64(-1)
+        sz = np.int64(1) if dz >= 0 else np.int64(-1)
+        dx = abs(dx)
+        dy = abs(dy)
+        dz = abs(dz)
+        n_steps = max(dx, max(dy, dz))
+        if (
+            meta[META_BLOCKS] + n_steps + 1 > block_coords.shape[0]
+            or 2 * (meta[META_BLOCKS] + n_steps + 1) > table.shape[0]
+        ):
+            return i
+        x = ox
+        y = oy
+        z = oz
+        tx = _next_edge_step(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+        ty = _next_edge_step(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+        tz = _next_edge_step(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+        step: Int = 0
+        while step < n_steps:
+            # Voxels step .. min(tx, ty, tz) - 1 share one block and one chunk.
+            if use_filter and (
+                x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2
+            ):
+                clo0, clo1, clo2, c_active, _, _, _ = _enter_chunk(
+                    x, y, z, chunk_n, chunk_offset, active, lut_lo
+                )
+                chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
+            if c_active:
+                _get_or_create_block(
+                    table, block_coords, logodds, mask, touched, touched_scan, meta,
+                    x >> 3, y >> 3, z >> 3,
+                )  # fmt: skip
+            step = min(tx, min(ty, tz))
+            if step >= n_steps:
+                break
+            if tx == step:
+                x = ox + sx * ((2 * step * dx + n_steps) // (2 * n_steps))
+                tx = _next_edge_step(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+            if ty == step:
+                y = oy + sy * ((2 * step * dy + n_steps) // (2 * n_steps))
+                ty = _next_edge_step(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+            if tz == step:
+                z = oz + sz * ((2 * step * dz + n_steps) // (2 * n_steps))
+                tz = _next_edge_step(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+    return n_end
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def mark_rays_two_way(
     table: np.ndarray,

@@ -19,15 +19,26 @@ Where a mapping cannot be made (no ``mmap``, strict overcommit refusing the size
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
 import math
 import mmap
 import os
 import sys
+import threading
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 from numpy.typing import DTypeLike, NDArray
 
-__all__ = ["physical_memory_bytes", "release_rows", "reserve"]
+__all__ = [
+    "physical_memory_bytes",
+    "populate_rows",
+    "populated_ahead",
+    "release_rows",
+    "reserve",
+]
 
 _MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000 if sys.platform == "linux" else 0)
 
@@ -72,6 +83,88 @@ def release_rows(array: NDArray[np.generic], start: int) -> None:
     end = len(buffer) // page * page
     if first < end and hasattr(mmap, "MADV_DONTNEED"):
         buffer.madvise(mmap.MADV_DONTNEED, first, end - first)
+
+
+_MADV_POPULATE_WRITE = 23  # Linux 5.14+
+
+
+def _load_madvise() -> Callable[[int, int, int], int] | None:
+    """Libc's ``madvise`` through ctypes (which releases the GIL during the call), or None."""
+    if sys.platform != "linux":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        fn = libc.madvise
+    except (OSError, AttributeError, TypeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_madvise = _load_madvise()
+
+
+def populate_rows(array: NDArray[np.generic], start: int, stop: int) -> bool:
+    """Fault in the pages of rows ``start .. stop-1`` of a reservation, contents unchanged.
+
+    ``MADV_POPULATE_WRITE`` makes the pages resident as a write would, in one system call,
+    without writing: safe while another thread writes the same rows. The GIL is released
+    during the call. Returns False where the kernel or the array cannot (not a
+    reservation, not Linux, a kernel before 5.14); nothing is changed then.
+    """
+    buffer = _mapping_of(array)
+    if buffer is None or _madvise is None:
+        return False
+    row_bytes = array.itemsize * math.prod(array.shape[1:])
+    page = mmap.PAGESIZE
+    first = int(start) * row_bytes // page * page
+    end = min(-(-(int(stop) * row_bytes) // page) * page, len(buffer) // page * page)
+    if first >= end:
+        return True
+    address = array.ctypes.data + first
+    return int(_madvise(address, end - first, _MADV_POPULATE_WRITE)) == 0
+
+
+_POPULATE_STEP_ROWS = 1024
+_POPULATE_IDLE_S = 0.0005
+
+
+@contextlib.contextmanager
+def populated_ahead(
+    reservations: Sequence[NDArray[np.generic]], used_rows: Callable[[], int], rows_ahead: int
+) -> Iterator[None]:
+    """While the block runs, a thread keeps rows ``used_rows() .. + rows_ahead`` resident.
+
+    Meant for a block in which another thread (a numba kernel without the GIL) writes new
+    rows one after the other: the page faults of those first writes then happen here, on
+    the other core, in batches. ``used_rows`` is read while it changes (a row count that
+    only grows). The thread stops when the block ends, or at once where populating is not
+    supported.
+    """
+    stop = threading.Event()
+
+    def populate() -> None:
+        done = 0
+        while not stop.is_set():
+            used = used_rows()
+            done = max(done, used)  # rows the writer reached are resident already
+            target = min(used + rows_ahead, reservations[0].shape[0])
+            if done >= target:
+                stop.wait(_POPULATE_IDLE_S)
+                continue
+            end = min(done + _POPULATE_STEP_ROWS, target)
+            if not all(populate_rows(r, done, end) for r in reservations):
+                return
+            done = end
+
+    worker = threading.Thread(target=populate, name="rolling-bonxai-prefault", daemon=True)
+    worker.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        worker.join()
 
 
 def _mapping_of(array: NDArray[np.generic]) -> mmap.mmap | None:

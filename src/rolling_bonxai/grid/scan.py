@@ -7,6 +7,7 @@ restricted to the active chunks of a chunk partition (the rolling map's case).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numba
@@ -30,6 +31,9 @@ __all__ = [
 
 _INT32_LIMIT = 2.0**31
 _PARALLEL_MIN_RAYS = 4096  # below this, marking rays on two threads does not pay
+_PREFAULT_MIN_RAYS = 256  # fewer rays waiting for new blocks: not worth a faulting thread
+_PREFAULT_ROWS_PER_RAY = 2  # the cold street scan makes 2.1 new blocks per ray
+_PREFAULT_MAX_ROWS = 16384  # resident rows beyond the blocks in use: at most ~38 MB
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,20 +210,15 @@ def apply_scan(
     parallel = n_end >= _PARALLEL_MIN_RAYS and numba.get_num_threads() >= 2
     run_serial(endpoints_only=parallel)
     if parallel:
-        counters[k.COUNT_RAY_VOXELS] += _mark_rays_in_parallel(
-            grid,
-            endpoints,
-            scan.origin,
-            ray_todo,
-            scan_id,
-            n,
-            offset,
-            active,
-            lut_lo,
-            dirty,
+        marking = _ParallelMarking(
+            grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo, dirty,
             progress,
-        )
-        run_serial(endpoints_only=False)  # rays that needed new blocks
+        )  # fmt: skip
+        counters[k.COUNT_RAY_VOXELS] += marking.run()
+        if np.any(ray_todo):  # rays that reached a missing block: create it, mark again
+            _create_missing_blocks(grid, scan, endpoints, ray_todo, n, offset, active, lut_lo)
+            counters[k.COUNT_RAY_VOXELS] += marking.run()
+        run_serial(endpoints_only=False)  # whatever is left (nothing, unless capacity ran out)
     touched, endpoint_mask, mask, logodds = grid.apply_arrays
     with parallel_launch():
         created, changed = k.apply_ray_misses(
@@ -241,43 +240,95 @@ def apply_scan(
     )
 
 
-def _mark_rays_in_parallel(
+class _ParallelMarking:
+    """Marks a scan's rays on two threads, as often as asked; ``run`` returns voxels visited.
+
+    Each run marks the rays still ``RAY_CAST`` (split so both threads get half of them) and
+    merges the second thread's marks. Rays that reach a block that does not exist yet are
+    left as they are. The second thread's block list is kept across runs: its rows are reset
+    once per scan, so a later run's marks in a block listed earlier must be merged too.
+    """
+
+    def __init__(
+        self,
+        grid: VoxelGrid,
+        endpoints: NDArray[np.int32],
+        origin: NDArray[np.int32],
+        ray_todo: NDArray[np.uint8],
+        scan_id: int,
+        n: int,
+        offset: int,
+        active: NDArray[np.uint8],
+        lut_lo: NDArray[np.int64],
+        dirty: NDArray[np.uint8],
+        progress: NDArray[np.int64],
+    ) -> None:
+        self._grid = grid
+        self._endpoints = endpoints
+        self._origin = origin
+        self._ray_todo = ray_todo
+        self._scan_id = scan_id
+        self._filter = (n, offset, active, lut_lo, dirty)
+        self._progress = progress
+        self._shadow_count = np.zeros(1, dtype=np.int64)
+
+    def run(self) -> int:
+        table, block_coords, logodds, mask, touched, touched_scan, meta = self._grid.kernel_arrays
+        endpoint_mask, scan_blocks = self._grid.scan_scratch
+        shadow, shadow_scan, shadow_blocks = self._grid.shadow_arrays
+        n, offset, active, lut_lo, dirty = self._filter
+        progress = self._progress
+        dirty_shadow = np.zeros_like(dirty)
+        visited = np.zeros(2, dtype=np.int64)
+        todo = np.flatnonzero(self._ray_todo)
+        split = int(todo[todo.shape[0] // 2]) if todo.shape[0] else 0
+        with parallel_launch():
+            k.mark_rays_two_way(
+                table, block_coords, logodds, mask, meta,
+                self._endpoints, self._origin, self._ray_todo, split, self._scan_id, n, offset,
+                active, lut_lo, dirty, dirty_shadow,
+                touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+                shadow, shadow_scan, shadow_blocks, self._shadow_count, visited,
+            )  # fmt: skip
+        k.merge_shadow(
+            touched, endpoint_mask, touched_scan, scan_blocks, progress,
+            shadow, shadow_blocks, int(self._shadow_count[0]), self._scan_id,
+        )  # fmt: skip
+        dirty |= dirty_shadow
+        return int(visited.sum())
+
+
+def _create_missing_blocks(
     grid: VoxelGrid,
+    scan: ScanEndpoints,
     endpoints: NDArray[np.int32],
-    origin: NDArray[np.int32],
     ray_todo: NDArray[np.uint8],
-    scan_id: int,
     n: int,
     offset: int,
     active: NDArray[np.uint8],
     lut_lo: NDArray[np.int64],
-    dirty: NDArray[np.uint8],
-    progress: NDArray[np.int64],
-) -> int:
-    """Mark the rays on two threads, merge the second thread's marks; returns voxels visited.
+) -> None:
+    """Create the blocks the rays still to mark need, in the serial pass's order.
 
-    Rays that reach a block that does not exist yet are left for the serial pass.
+    Many new blocks (a first scan, a scan into unmapped space) mean many first writes of
+    fresh memory: a second thread faults their pages in meanwhile.
     """
-    table, block_coords, logodds, mask, touched, touched_scan, meta = grid.kernel_arrays
-    endpoint_mask, scan_blocks = grid.scan_scratch
-    shadow, shadow_scan, shadow_blocks = grid.shadow_arrays
-    shadow_count = np.zeros(1, dtype=np.int64)
-    dirty_shadow = np.zeros_like(dirty)
-    visited = np.zeros(2, dtype=np.int64)
-    with parallel_launch():
-        k.mark_rays_two_way(
-            table, block_coords, logodds, mask, meta,
-            endpoints, origin, ray_todo, endpoints.shape[0] // 2, scan_id, n, offset,
-            active, lut_lo, dirty, dirty_shadow,
-            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
-            shadow, shadow_scan, shadow_blocks, shadow_count, visited,
-        )  # fmt: skip
-    k.merge_shadow(
-        touched, endpoint_mask, touched_scan, scan_blocks, progress,
-        shadow, shadow_blocks, int(shadow_count[0]), scan_id,
-    )  # fmt: skip
-    dirty |= dirty_shadow
-    return int(visited.sum())
+    waiting = int(np.count_nonzero(ray_todo))
+    faulting: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
+    if waiting >= _PREFAULT_MIN_RAYS:
+        faulting = grid.faulting_ahead(min(_PREFAULT_MAX_ROWS, _PREFAULT_ROWS_PER_RAY * waiting))
+    start = 0
+    with faulting:
+        while True:
+            arrays = grid.kernel_arrays
+            start = int(
+                k.create_ray_blocks(
+                    *arrays, endpoints, scan.origin, ray_todo, start, n, offset, active, lut_lo
+                )
+            )
+            if start >= endpoints.shape[0]:
+                return
+            grid.grow(_blocks_wanted(scan, start))
 
 
 def _blocks_wanted(scan: ScanEndpoints, index: int) -> int:

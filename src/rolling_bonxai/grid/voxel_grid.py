@@ -20,6 +20,7 @@ arrays or the new ones, never a mix of sizes.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
 
@@ -27,7 +28,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.grid import _kernels as k
-from rolling_bonxai.grid._reserve import physical_memory_bytes, release_rows, reserve
+from rolling_bonxai.grid._reserve import (
+    physical_memory_bytes,
+    populated_ahead,
+    release_rows,
+    reserve,
+)
 
 __all__ = ["BLOCK_BYTES", "BoxBlocks", "VoxelGrid"]
 
@@ -254,6 +260,20 @@ class VoxelGrid:
             grown = grown._replace(arrays=_with_table(grown.arrays, table_size, used))
         if grown is not old:
             self._storage = grown  # the one commit point
+
+    def faulting_ahead(self, rows_ahead: int) -> contextlib.AbstractContextManager[None]:
+        """While in the block, fault in the rows the grid is about to use, on a thread.
+
+        For a caller about to create many blocks: their first writes would otherwise fault
+        each page in on the creating thread. Rows up to ``rows_ahead`` past the block count
+        become resident (contents unchanged), so at most that many unused rows stay
+        resident afterwards. Nothing happens outside a reservation.
+        """
+        room = self._storage.room
+        if room is None:
+            return contextlib.nullcontext()
+        meta = self._meta
+        return populated_ahead(room, lambda: int(meta[k.META_BLOCKS]), rows_ahead)
 
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.

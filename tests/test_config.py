@@ -62,6 +62,7 @@ README_DEFAULTS: dict[str, object] = {
     "rolling.asyncio.enable_io": False,
     "rolling.asyncio.num_load_threads": 3,
     "rolling.asyncio.num_save_threads": 1,
+    "rolling.asyncio.max_save_backlog_mib": 64,
     "server.cleanup_interval_sec": 300.0,
     "stats.enable_stats": True,
     "stats.quick_stats": True,
@@ -165,7 +166,7 @@ def test_defaults_equal_readme_table() -> None:
     assert params.rolling.loading_policy.canonical_name == "neighbourhood"
 
 
-PORT_ONLY_KEYS = frozenset({"rolling.storage.url"})
+PORT_ONLY_KEYS = frozenset({"rolling.storage.url", "rolling.asyncio.max_save_backlog_mib"})
 """Parameters this port added (the original's README does not list them)."""
 
 
@@ -294,6 +295,8 @@ BAD_VALUES: list[tuple[str, object, str]] = [
     ("rolling.asyncio.num_load_threads", 65, "[1, 64]"),
     ("rolling.asyncio.num_save_threads", 0, "[1, 64]"),
     ("rolling.asyncio.num_save_threads", 1000, "[1, 64]"),
+    ("rolling.asyncio.max_save_backlog_mib", -1, "[0, 65536]"),
+    ("rolling.asyncio.max_save_backlog_mib", 65_537, "[0, 65536]"),
     ("server.cleanup_interval_sec", 0.0, "> 0"),
     ("stats.publish_rate", 0.0, "> 0"),
     ("stats.publish_rate", -3.0, "> 0"),
@@ -401,6 +404,8 @@ def test_direct_construction_validates_too() -> None:
         ("rolling.asyncio.num_load_threads", 2.5, "expected an int"),
         ("rolling.asyncio.num_load_threads", "3", "expected an int"),
         ("rolling.asyncio.num_load_threads", False, "expected an int"),
+        ("rolling.asyncio.max_save_backlog_mib", 0.5, "expected an int"),
+        ("rolling.asyncio.max_save_backlog_mib", "64MB", "expected an int"),
         ("rolling.loading_policy.temporal.max_age_s", math.inf, "expected an int"),
         ("rolling.asyncio.enable_io", 0, "expected a bool"),
         ("rolling.asyncio.enable_io", "true", "expected a bool"),
@@ -714,6 +719,7 @@ def _valid_params(draw: st.DrawFn) -> RollingParams:
         "rolling.asyncio.enable_io": enable_io,
         "rolling.asyncio.num_load_threads": draw(st.integers(1, 64)),
         "rolling.asyncio.num_save_threads": draw(st.integers(1, 64)),
+        "rolling.asyncio.max_save_backlog_mib": draw(st.integers(0, 65_536)),
         "server.cleanup_interval_sec": draw(st.floats(1e-3, 1e6)),
         "stats.enable_stats": draw(st.booleans()),
         "stats.quick_stats": draw(st.booleans()),

@@ -9,12 +9,26 @@ request order). The executor is FIFO, so every request submits one generic job t
 the best entry of our own heap when it runs; cancelled or re-prioritised entries are skipped.
 
 Saves run on ``num_save_threads`` single-thread executors ("shards"); a key always goes to
-the same shard (a stable hash of the key), so all disk operations of one key (saves and
-set-asides) run on one thread in submission order and no two threads ever write one key.
-Each key has an ordered list of operations; a job runs the list from its head, and
-consecutive saves of one key collapse into one write of the newest snapshot, so an older
-snapshot can never overwrite a newer one. A snapshot stays in memory until it is on disk,
-which gives the two properties the original lacked (SPEC D1, D2):
+the same shard (a stable hash of the key). Each key has an ordered list of operations (saves
+and set-asides); a job claims the key (``_KeyOps.owner``, under the lock), runs the list
+from its head until it is empty and releases the claim in the same locked block that finds
+it empty, so no queued operation is ever stranded. A job that finds the key claimed returns
+at once: the claimant drains the list. All disk operations of one key therefore run in
+submission order and never two at once, whichever thread runs them. Consecutive saves of
+one key collapse into one write of the newest snapshot, so an older snapshot can never
+overwrite a newer one.
+
+Priorities: loaders run at nice 5 (a load is on the mapping's critical path), the shard
+savers at nice 19, so they never compete with the mapping thread for a core. When mapping
+keeps every core busy they barely run, so the backlog is bounded: once the bytes of the
+snapshots waiting for the disk exceed ``max_save_backlog_bytes``, one "urgent" saver at
+nice 5 (started on first need) also drains keys, oldest queued job first, until the backlog
+is back under the bound. Memory is then bounded by the bound plus what is being written,
+and the mapping thread never waits. Niceness is best effort (Linux per-thread nice; an
+unprivileged thread cannot lower it again, hence two threads rather than one that switches).
+
+A snapshot stays in memory until it is on disk, which gives the two properties the original
+lacked (SPEC D1, D2):
 
 * a load of a key with a save queued, running or failed is served from that snapshot at
   once (never from a half-written or stale file);
@@ -38,11 +52,16 @@ Decisions:
   served from memory, also counted in ``loads_from_memory``); ``saves_completed`` counts
   save requests whose data is on disk (a snapshot superseded by a newer one of the same key
   counts when the newer one is written); ``saves_failed`` counts failed write attempts.
+* The backlog counts each queued save at its snapshot's ``nbytes`` when queued (block copies,
+  for an eviction) and recounts it once the saver has turned it into cells; failed saves held
+  for a retry count too (they hold memory), but only keys with a job to run are drained.
 """
 
 from __future__ import annotations
 
+import functools
 import heapq
+import itertools
 import logging
 import math
 import os
@@ -94,18 +113,23 @@ MAX_RETRY_PAUSE_S = 30.0
 # ---------------------------------------------------------------------------------------------
 
 
-_WORKER_NICENESS = 5
+_WORKER_NICENESS = 5  # loaders and the urgent saver: on the mapping's critical path
+_SAVER_NICENESS = 19  # shard savers: only idle CPU (the urgent saver bounds their backlog)
+DEFAULT_MAX_SAVE_BACKLOG_BYTES = 64 * 2**20
+"""Default bound of the snapshots waiting for the disk before the urgent saver helps."""
+URGENT_SAVER_NAME = "rolling-bonxai-save-urgent"
 
 
-def _yield_to_mapping_thread() -> None:
-    """Lower this worker thread's CPU priority (Linux: per-thread nice), best effort.
+def _yield_to_mapping_thread(niceness: int = _WORKER_NICENESS) -> None:
+    """Lower this worker thread's CPU priority to ``niceness`` (Linux: per-thread nice).
 
-    On a 2-core robot computer the mapping thread should win the CPU; disk work may wait.
+    Best effort: on a 2-core robot computer the mapping thread should win the CPU; disk work
+    may wait. Elsewhere, or when not permitted, the thread keeps its priority.
     """
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), _WORKER_NICENESS)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
     except (AttributeError, OSError):  # not Linux, or not permitted: keep the default
-        log.debug("could not lower the priority of I/O worker threads")
+        log.debug("could not lower the priority of an I/O worker thread to nice %d", niceness)
 
 
 def _check_box_inside(
@@ -302,6 +326,9 @@ class IOStats:
     retry: the queue a database outage fills); ``retry_rounds`` counts automatic retries.
     ``load_seconds`` and ``save_seconds`` sum worker wall time (decode + read, encode +
     write), so ``bytes_read / load_seconds`` is a per-worker throughput in B/s.
+    ``save_backlog_bytes`` is the memory held by snapshots waiting for the disk (queued,
+    being written or failed); ``urgent_saves`` counts the disk operations (writes and
+    set-asides) the urgent saver ran because that backlog was over its bound: backpressure.
     """
 
     loads_requested: int
@@ -321,6 +348,8 @@ class IOStats:
     quarantined: int
     unsaved_saves: int = 0
     retry_rounds: int = 0
+    save_backlog_bytes: int = 0
+    urgent_saves: int = 0
 
 
 class UnsavedChunksError(StorageError):
@@ -341,9 +370,10 @@ class UnsavedChunksError(StorageError):
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class _SaveOp:
     cells: ChunkCells
+    nbytes: int  # what this snapshot adds to the backlog (see ChunkIO._backlog_bytes)
 
 
 @dataclass(frozen=True, slots=True)
@@ -356,7 +386,8 @@ class _KeyOps:
     """Outstanding disk operations of one key, in submission order."""
 
     ops: deque[_SaveOp | _AsideOp] = field(default_factory=deque)
-    jobs: int = 0  # submitted jobs for this key not yet finished
+    owner: int = 0  # the claim of the job draining ``ops`` (0: none); changed under the lock
+    jobs: int = 0  # submitted jobs for this key not yet finished (and an urgent drain)
     failed_seq: int = -1  # jobs submitted at or before this sequence number skip
     error: Exception | None = None  # why the last attempt failed; None if it did not
 
@@ -376,9 +407,13 @@ class ChunkIO:
             :data:`MAX_RETRY_PAUSE_S` while they keep failing (a database that went away);
             the pause resets once nothing is left unsaved. ``None``: only
             :meth:`retry_failed_saves` retries.
+        max_save_backlog_bytes: Bytes of snapshots waiting for the disk (>= 0) beyond which
+            the urgent saver (nice 5) helps the savers (nice 19), oldest queued job first,
+            until the backlog is back under it (``rolling.asyncio.max_save_backlog_mib``).
+            0: it helps whenever anything waits.
 
     Raises:
-        ValueError: If a thread count is below 1.
+        ValueError: If a thread count is below 1 or the backlog bound is not an int >= 0.
     """
 
     def __init__(
@@ -389,6 +424,7 @@ class ChunkIO:
         num_save_threads: int = 1,
         clock_ns: Callable[[], int] = time.time_ns,
         retry_after_s: float | None = None,
+        max_save_backlog_bytes: int = DEFAULT_MAX_SAVE_BACKLOG_BYTES,
     ) -> None:
         if retry_after_s is not None and not (0.0 < float(retry_after_s) <= MAX_RETRY_PAUSE_S):
             raise ValueError(
@@ -405,6 +441,12 @@ class ChunkIO:
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        bound = max_save_backlog_bytes
+        if isinstance(bound, bool) or not isinstance(bound, int) or bound < 0:
+            raise ValueError(
+                f"max_save_backlog_bytes must be an integer >= 0 (bytes), got {bound!r}; "
+                f"the default is {DEFAULT_MAX_SAVE_BACKLOG_BYTES} (64 MiB)"
+            )
         self._store = store
         self._cs = coordinate_system
         self._resolution = float(coordinate_system.resolution)
@@ -426,6 +468,15 @@ class ChunkIO:
         self._progress = 0  # jobs finished so far: close() waits while it grows
         self._failures: list[SaveFailure] = []
         self._internal_errors: list[BaseException] = []
+        self._claims = itertools.count(1)  # claim tokens (_KeyOps.owner)
+        # the backlog and the urgent saver
+        self._max_backlog_bytes = bound
+        self._backlog_bytes = 0  # sum of _SaveOp.nbytes over every op held in self._keys
+        self._submitted: deque[tuple[int, ChunkKey, _KeyOps]] = deque()  # jobs, oldest first
+        self._urgent_wake = threading.Condition(self._lock)
+        self._urgent_thread: threading.Thread | None = None  # started on first need
+        self._urgent_stop = False
+        self._urgent_saves = 0
         # counters
         self._loads_requested = 0
         self._loads_completed = 0
@@ -438,11 +489,17 @@ class ChunkIO:
         self._load_seconds = 0.0
         self._save_seconds = 0.0
         self._load_pool = ThreadPoolExecutor(
-            num_load_threads, "rolling-bonxai-load", initializer=_yield_to_mapping_thread
+            num_load_threads,
+            "rolling-bonxai-load",
+            initializer=functools.partial(_yield_to_mapping_thread, _WORKER_NICENESS),
         )
-        # One thread per shard: a key's operations are FIFO on one thread (see the docstring).
+        # One thread per shard; a key's jobs queue FIFO on its shard (see the docstring).
         self._save_pools = tuple(
-            ThreadPoolExecutor(1, f"rolling-bonxai-save-{i}", initializer=_yield_to_mapping_thread)
+            ThreadPoolExecutor(
+                1,
+                f"rolling-bonxai-save-{i}",
+                initializer=functools.partial(_yield_to_mapping_thread, _SAVER_NICENESS),
+            )
             for i in range(num_save_threads)
         )
 
@@ -526,6 +583,8 @@ class ChunkIO:
                 quarantined=self._store.quarantined_count,
                 unsaved_saves=sum(1 for s in self._keys.values() if s.ops and s.error is not None),
                 retry_rounds=self._retry_rounds,
+                save_backlog_bytes=self._backlog_bytes,
+                urgent_saves=self._urgent_saves,
             )
 
     # ------------------------------------------------------------------ loads
@@ -746,7 +805,7 @@ class ChunkIO:
         with self._lock:
             self._check_open()
             self._saves_requested += 1
-            self._queue_op_locked(key, _SaveOp(cells))
+            self._queue_op_locked(key, _SaveOp(cells, cells.nbytes))
 
     def set_aside(self, key: ChunkKey, reason: str) -> None:
         """Queue moving the key's files into the quarantine, ordered with its saves.
@@ -778,6 +837,8 @@ class ChunkIO:
         if state is None:
             state = self._keys[key] = _KeyOps()
         state.ops.append(op)
+        if isinstance(op, _SaveOp):
+            self._backlog_bytes += op.nbytes
         self._submit_save_job_locked(key)
 
     def _shard(self, key: ChunkKey) -> ThreadPoolExecutor:
@@ -790,46 +851,83 @@ class ChunkIO:
         """Submit one job for ``key`` to its shard; the counters change only once it is queued.
 
         The job decrements them in its ``finally`` under the same lock, so they cannot leak.
+        The job is also remembered, in submission order, for the urgent saver.
         """
         self._seq += 1
         state = self._keys[key]
         self._shard(key).submit(self._save_job, key, state, self._seq)
         state.jobs += 1
         self._save_jobs += 1
+        submitted = self._submitted
+        submitted.append((self._seq, key, state))
+        while submitted and not self._runnable_locked(*submitted[0]):
+            submitted.popleft()  # stale: drained, claimed, failed or replaced
+        if self._backlog_bytes > self._max_backlog_bytes and submitted:
+            self._wake_urgent_locked()
+
+    def _runnable_locked(self, seq: int, key: ChunkKey, state: _KeyOps) -> bool:
+        """Whether the job ``seq`` of ``key`` would still find work that nobody claimed."""
+        return (
+            state.owner == 0
+            and bool(state.ops)
+            and seq > state.failed_seq
+            and self._keys.get(key) is state
+        )
+
+    def _claim_locked(self, state: _KeyOps) -> int:
+        """Claim ``state`` for the calling job (its owner was 0); returns the claim token."""
+        token = next(self._claims)
+        state.owner = token
+        state.error = None
+        return token
 
     def _save_job(self, key: ChunkKey, state: _KeyOps, seq: int) -> None:
-        """Run the key's queued operations in order (only this key's shard thread runs them).
+        """Drain the key's queued operations in order, unless another job has claimed them.
 
         Jobs submitted before the key's last failure skip: their operations were part of
         the failed attempt and wait for :meth:`retry_failed_saves` or a newer save.
         """
+        token = 0
         try:
             with self._lock:
-                run = seq > state.failed_seq
-                if run:
-                    state.error = None
-            if run:
-                self._run_key_ops(key, state)
+                if seq > state.failed_seq and state.owner == 0:
+                    token = self._claim_locked(state)
+            if token:
+                self._run_key_ops(key, state, token, urgent=False)
         except BaseException as err:  # a bug: poll() raises it
-            log.error("ChunkIO save job of chunk %s failed: %r", key, err)
-            with self._lock:
-                self._internal_errors.append(err)
+            self._record_internal_error(key, err)
             if not isinstance(err, Exception):
                 raise
         finally:
-            with self._changed:
-                state.jobs -= 1
-                self._save_jobs -= 1
-                self._progress += 1
-                if not state.ops and state.jobs <= 0 and self._keys.get(key) is state:
-                    del self._keys[key]
-                self._changed.notify_all()
+            self._end_job(key, state, token)
 
-    def _run_key_ops(self, key: ChunkKey, state: _KeyOps) -> None:
-        """Perform ``state.ops`` from the head until empty or a failure."""
+    def _record_internal_error(self, key: ChunkKey, err: BaseException) -> None:
+        log.error("ChunkIO save job of chunk %s failed: %r", key, err)
+        with self._lock:
+            self._internal_errors.append(err)
+
+    def _end_job(self, key: ChunkKey, state: _KeyOps, token: int) -> None:
+        """A save job (or urgent drain) ended: release a claim it still holds, count it."""
+        with self._changed:
+            if token and state.owner == token:  # left by an exception inside the drain
+                state.owner = 0
+            state.jobs -= 1
+            self._save_jobs -= 1
+            self._progress += 1
+            if not state.ops and state.jobs <= 0 and self._keys.get(key) is state:
+                del self._keys[key]
+            self._changed.notify_all()
+
+    def _run_key_ops(self, key: ChunkKey, state: _KeyOps, token: int, *, urgent: bool) -> None:
+        """Perform ``state.ops`` from the head until empty or a failure, then release.
+
+        The claim ``token`` is released in the locked block that finds the list empty (or
+        records the failure), so an operation queued later gets a job that can claim it.
+        """
         while True:
             with self._lock:
                 if not state.ops:
+                    state.owner = 0
                     return
                 head = state.ops[0]
                 count = 1
@@ -848,9 +946,13 @@ class ChunkIO:
             elapsed = time.perf_counter() - start
             with self._lock:
                 self._save_seconds += elapsed
+                if urgent:
+                    self._urgent_saves += 1
                 if error is None:
                     for _ in range(count):
-                        state.ops.popleft()
+                        done = state.ops.popleft()
+                        if isinstance(done, _SaveOp):
+                            self._backlog_bytes -= done.nbytes
                     if isinstance(op, _SaveOp):
                         self._saves_completed += count
                     continue
@@ -858,12 +960,71 @@ class ChunkIO:
                 state.failed_seq = self._seq
                 self._failures.append(SaveFailure(key, error))
                 self._saves_failed += 1
+                state.owner = 0
             log.warning("saving chunk %s failed (kept in memory): %s", key, error)
             return
 
+    # ------------------------------------------------------------------ the urgent saver
+
+    def _wake_urgent_locked(self) -> None:
+        """The backlog is over its bound: start the urgent saver if needed and wake it."""
+        if self._urgent_thread is None:
+            if self._closing:
+                return  # close() gives every key a job; the shards are not starved then
+            self._urgent_thread = threading.Thread(
+                target=self._urgent_loop, name=URGENT_SAVER_NAME, daemon=True
+            )
+            self._urgent_thread.start()
+        self._urgent_wake.notify()
+
+    def _pick_urgent_locked(self) -> tuple[ChunkKey, _KeyOps] | None:
+        """The key of the oldest runnable job while the backlog is over its bound, else None."""
+        submitted = self._submitted
+        while self._backlog_bytes > self._max_backlog_bytes and submitted:
+            seq, key, state = submitted.popleft()
+            if self._runnable_locked(seq, key, state):
+                return key, state
+        return None
+
+    def _urgent_loop(self) -> None:
+        """The urgent saver: drain the oldest waiting keys while the backlog is too big."""
+        _yield_to_mapping_thread(_WORKER_NICENESS)
+        while True:
+            with self._urgent_wake:
+                picked = None if self._urgent_stop else self._pick_urgent_locked()
+                while picked is None:
+                    if self._urgent_stop:
+                        return
+                    self._urgent_wake.wait()
+                    picked = None if self._urgent_stop else self._pick_urgent_locked()
+                key, state = picked
+                token = self._claim_locked(state)
+                state.jobs += 1  # counted like a job: flush() and close() wait for it
+                self._save_jobs += 1
+            try:
+                self._run_key_ops(key, state, token, urgent=True)
+            except Exception as err:  # a bug: poll() raises it; the saver goes on
+                self._record_internal_error(key, err)
+            finally:
+                self._end_job(key, state, token)
+
+    def _stop_urgent(self, wait: bool) -> None:
+        with self._lock:
+            self._urgent_stop = True
+            self._urgent_wake.notify_all()
+            thread = self._urgent_thread
+        if wait and thread is not None:
+            thread.join()
+
     def _perform(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
         if isinstance(op, _SaveOp):
-            data = encode_cells(op.cells.voxels, op.cells.logodds, self._resolution)
+            cells = op.cells
+            voxels, logodds = cells.voxels, cells.logodds  # block copies become cells here
+            with self._lock:  # recount: the copies are gone (the claimant holds ``op``)
+                held = cells.nbytes
+                self._backlog_bytes += held - op.nbytes
+                op.nbytes = held
+            data = encode_cells(voxels, logodds, self._resolution)
             self._store.write(key, data, self._clock_ns())
             return
         try:
@@ -983,6 +1144,7 @@ class ChunkIO:
             lambda: self._save_jobs <= 0, deadline, stall_timeout_s
         )
         loads_done = self._wait_with_progress(lambda: not self._running, deadline, stall_timeout_s)
+        self._stop_urgent(wait=saves_done)
         for pool in self._save_pools:
             pool.shutdown(wait=saves_done)
         self._load_pool.shutdown(wait=loads_done)

@@ -14,7 +14,8 @@ The tree mirrors the parameters declared by the original C++ node (SPEC C10.1)::
                               planar.{radius, z_min, z_max, use_relative},
                               temporal.{radius, age_weightage, max_age_s}
           storage:            full_save_folder_path, url (this port: a database store)
-          asyncio:            enable_io, num_load_threads, num_save_threads
+          asyncio:            enable_io, num_load_threads, num_save_threads,
+                              max_save_backlog_mib (this port: the save backlog bound)
         server:        cleanup_interval_sec
         stats:         enable_stats, quick_stats, publish_occupied_voxels, publish_rate
 
@@ -169,6 +170,8 @@ MAX_RANGE_M = 1e4
 """Largest sensor range, metres."""
 MAX_THREADS = 64
 """Most load or save worker threads."""
+MAX_SAVE_BACKLOG_MIB = 65_536
+"""Largest bound of the snapshots waiting for the disk, MiB (64 GiB)."""
 MAX_AGE_S = 10**9
 """Largest temporal max_age_s (about 31 years; in ns it still fits int64)."""
 MAX_Z_M = 1e7
@@ -184,6 +187,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "rolling.loading_policy.temporal.max_age_s": (1, MAX_AGE_S),
     "rolling.asyncio.num_load_threads": (1, MAX_THREADS),
     "rolling.asyncio.num_save_threads": (1, MAX_THREADS),
+    "rolling.asyncio.max_save_backlog_mib": (0, MAX_SAVE_BACKLOG_MIB),
 }
 """Ranges of the bounded parameters, by dotted key (documentation and tests; the sections
 check them). Beyond these, n = chunk_size / resolution is at most
@@ -655,7 +659,11 @@ class AsyncIOParams(_Section):
     Attributes:
         enable_io: Save evicted chunks to disk and load them back; false = forgetful window.
         num_load_threads: Load workers, >= 1.
-        num_save_threads: Save workers, >= 1.
+        num_save_threads: Save workers, >= 1. They run at the lowest CPU priority (nice 19).
+        max_save_backlog_mib: MiB of snapshots waiting for the disk beyond which one more
+            saver at nice 5 writes the oldest ones, until the backlog is back under it; in
+            [0, 65536] (this port; 0: it helps whenever anything waits). It bounds the
+            memory of saves when mapping keeps every core busy.
     """
 
     _PREFIX: ClassVar[str] = "rolling.asyncio"
@@ -663,6 +671,7 @@ class AsyncIOParams(_Section):
     enable_io: bool = False
     num_load_threads: int = 3
     num_save_threads: int = 1
+    max_save_backlog_mib: int = 64
 
     def __post_init__(self) -> None:
         self._check_types()
@@ -680,6 +689,19 @@ class AsyncIOParams(_Section):
             MAX_THREADS,
             " (with no save thread no save would ever finish)",
         )
+        _check_int_range(
+            self._key("max_save_backlog_mib"),
+            self.max_save_backlog_mib,
+            0,
+            MAX_SAVE_BACKLOG_MIB,
+            " (MiB of snapshots waiting for the disk before a saver at normal priority helps; "
+            "the default 64 suits most robots, lower it to bound memory more tightly)",
+        )
+
+    @property
+    def max_save_backlog_bytes(self) -> int:
+        """``max_save_backlog_mib`` in bytes."""
+        return self.max_save_backlog_mib * 2**20
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,285 @@
+"""The save backlog bound: nice-19 savers plus an urgent saver, on real files and threads.
+
+The shard savers may not run for a while (mapping keeps every core busy); here a real file
+store makes their writes wait on an event, which stands for that starvation without timing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rolling_bonxai.chunk_io import URGENT_SAVER_NAME, ChunkCells, ChunkIO
+from rolling_bonxai.chunks.timestamp import ChunkTimestamp
+from rolling_bonxai.grid.bonxai_format import decode_cells
+from rolling_bonxai.grid.voxel_grid import VoxelGrid
+from rolling_bonxai.rolling_map import RollingOccupancyMap
+from rolling_bonxai.storage.filesystem import FileChunkStore
+from rolling_bonxai.types import ChunkKey
+from tests.conftest import ring_scan, rolling_params
+from tests.test_chunk_io import CS, WAIT_S, assert_same, file_cells, io_threads
+
+CELLS = 64
+SNAPSHOT_BYTES = CELLS * (3 * 4 + 4)  # (K, 3) int32 voxels + (K,) int32 log-odds
+
+
+def numbered(key: ChunkKey, number: int, cells: int = CELLS) -> ChunkCells:
+    """A snapshot of ``key`` with ``cells`` cells whose log-odds all equal ``number``."""
+    lo, _ = CS.chunk_voxel_bounds(key)
+    n = CS.voxels_per_chunk
+    flat = np.arange(cells)
+    local = np.stack([flat // (n * n), (flat // n) % n, flat % n], axis=1)
+    voxels = (local + lo).astype(np.int32)
+    return ChunkCells(voxels, np.full(cells, number, np.int32))
+
+
+class GatedStore(FileChunkStore):
+    """A real file store whose writes on shard threads wait until ``gate`` is set.
+
+    It records every finished write as (thread name, key, snapshot number), and counts the
+    times two threads were inside ``write`` for one key at once (which must never happen).
+    """
+
+    def __init__(self, root: Path, gate: threading.Event) -> None:
+        super().__init__(root)
+        self.gate = gate
+        self.shard_waiting = threading.Event()  # a shard thread is held at the gate
+        self.guard = threading.Lock()
+        self.inside: dict[ChunkKey, int] = {}
+        self.overlaps = 0
+        self.log: list[tuple[str, ChunkKey, int]] = []
+
+    def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
+        number = int(decode_cells(data).logodds[0])
+        name = threading.current_thread().name
+        with self.guard:
+            self.inside[key] = self.inside.get(key, 0) + 1
+            self.overlaps += self.inside[key] > 1
+        try:
+            if name != URGENT_SAVER_NAME:
+                self.shard_waiting.set()
+                if not self.gate.wait(WAIT_S):  # hang guard: fails the save, never passes
+                    raise RuntimeError("the test never opened the gate")
+            stamp = super().write(key, data, now_ns)
+            with self.guard:
+                self.log.append((name, key, number))
+            return stamp
+        finally:
+            with self.guard:
+                self.inside[key] -= 1
+
+    def numbers(self, key: ChunkKey) -> list[int]:
+        with self.guard:
+            return [n for _, k, n in self.log if k == key]
+
+
+def wait_until(condition: Callable[[], bool]) -> None:
+    """Wait for another thread's progress; the deadline is a hang guard, not a threshold."""
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        assert time.monotonic() < deadline, "the I/O threads made no progress"
+        time.sleep(0.005)
+
+
+def test_backlog_over_the_bound_is_drained_by_the_urgent_saver(tmp_path: Path) -> None:
+    """The shard thread is stuck in a write; the urgent saver writes the oldest waiting keys
+    until the backlog is under the bound, then stops; per-key order holds throughout."""
+    gate = threading.Event()
+    store = GatedStore(tmp_path / "map", gate)
+    bound = 5 * SNAPSHOT_BYTES // 2  # two and a half snapshots
+    io = ChunkIO(store, CS, num_load_threads=1, num_save_threads=1, max_save_backlog_bytes=bound)
+    keys: list[ChunkKey] = [(i, 0, 0) for i in range(6)]
+    k0, k1, k2, k3, k4, k5 = keys
+    io.submit_save(k0, numbered(k0, 1))
+    assert store.shard_waiting.wait(WAIT_S)  # the only shard thread now holds k0
+    assert io.stats().save_backlog_bytes == SNAPSHOT_BYTES
+    assert not any(t.name == URGENT_SAVER_NAME for t in threading.enumerate())  # not needed
+    newest = {k0: 1}
+    for number, key in enumerate([k1, k2, k1, k3, k4, k5], start=2):  # k1 twice
+        io.submit_save(key, numbered(key, number))
+        newest[key] = number
+
+    # Memory falls to the bound: k0 (being written) and the newest key, k5, are left.
+    wait_until(lambda: io.stats().save_backlog_bytes <= bound)
+    s = io.stats()
+    assert s.save_backlog_bytes == 2 * SNAPSHOT_BYTES
+    assert io.pending_saves() == {k0, k5}
+    with store.guard:
+        urgent = [(k, n) for name, k, n in store.log if name == URGENT_SAVER_NAME]
+        assert len(urgent) == len(store.log)  # the shard thread wrote nothing yet
+    first_seen = list(dict.fromkeys(k for k, _ in urgent))
+    assert first_seen == [k1, k2, k3, k4]  # oldest first
+    assert s.urgent_saves == len(urgent) and 4 <= len(urgent) <= 5
+    assert store.numbers(k1)[-1] == newest[k1]  # k1's second snapshot replaced its first
+    assert_same(file_cells(store, k1), numbered(k1, newest[k1]))
+    assert io.snapshot(k5) is not None  # a load of k5 would be served from memory
+
+    gate.set()  # the shard thread runs again and writes what is left
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.poll() == ([], [])
+    io.close()
+    assert store.overlaps == 0
+    for key, last in newest.items():
+        numbers = store.numbers(key)
+        assert numbers == sorted(numbers), f"an older snapshot of {key} was written later"
+        assert numbers[-1] == last
+        assert_same(file_cells(store, key), numbered(key, last))
+    with store.guard:
+        by_shard = {k for name, k, _ in store.log if name != URGENT_SAVER_NAME}
+    assert by_shard == {k0, k5}
+    s = io.stats()
+    assert s.saves_requested == s.saves_completed == 7 and s.saves_failed == 0
+    assert s.save_backlog_bytes == 0 and s.pending_saves == 0
+    assert io_threads() == []  # close() stopped the urgent saver too
+
+
+def test_block_copies_count_until_the_saver_turns_them_into_cells(tmp_path: Path) -> None:
+    """An eviction's block copies count at their size; the saver recounts them as cells."""
+    gate = threading.Event()
+    store = GatedStore(tmp_path / "map", gate)
+    io = ChunkIO(store, CS, num_save_threads=1)
+    key: ChunkKey = (1, -2, 0)
+    eager = numbered(key, 7, cells=500)
+    grid = VoxelGrid()
+    grid.set_cells(eager.voxels, eager.logodds)
+    lo, hi = CS.chunk_voxel_bounds(key)
+    lazy = ChunkCells.from_blocks(grid.copy_box(lo, hi), lo, hi)
+    copies = lazy.nbytes
+    io.submit_save(key, lazy)
+    assert store.shard_waiting.wait(WAIT_S)  # encoded, held at the gate
+    assert io.stats().save_backlog_bytes == lazy.nbytes == eager.nbytes != copies
+    io.submit_save(key, eager)  # queued behind the write in progress
+    assert io.stats().save_backlog_bytes == 2 * eager.nbytes
+    gate.set()
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.stats().save_backlog_bytes == 0 and io.stats().urgent_saves == 0
+    io.close()
+    assert store.numbers(key) == [7, 7]
+
+
+def test_one_key_never_runs_on_two_threads_under_contention(tmp_path: Path) -> None:
+    """The bound is one small snapshot, so the urgent saver keeps taking waiting keys while
+    two shard threads drain theirs. Each key's writes stay in order and one at a time, and
+    nothing is lost. The shard threads are held until the urgent saver wrote once, so both
+    kinds of thread certainly write."""
+    urgent_wrote = threading.Event()
+
+    class FirstUrgentStore(GatedStore):
+        def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
+            stamp = super().write(key, data, now_ns)
+            if threading.current_thread().name == URGENT_SAVER_NAME:
+                urgent_wrote.set()  # opens the gate of the shard threads
+            return stamp
+
+    cells = 4
+    store = FirstUrgentStore(tmp_path / "map", urgent_wrote)
+    io = ChunkIO(
+        store,
+        CS,
+        num_load_threads=1,
+        num_save_threads=2,
+        max_save_backlog_bytes=numbered((0, 0, 0), 0, cells).nbytes,
+    )
+    keys: list[ChunkKey] = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (-2, 3, 1)]
+    newest: dict[ChunkKey, int] = {keys[0]: 1}
+    io.submit_save(keys[0], numbered(keys[0], 1, cells))  # at the bound, not over it
+    assert store.shard_waiting.wait(WAIT_S)  # a shard thread holds key 0 at the gate
+    for number in range(2, 2001):
+        key = keys[number % len(keys)] if number % 3 else keys[0]  # key 0 is hot
+        io.submit_save(key, numbered(key, number, cells))
+        newest[key] = number
+        if number % 500 == 0:
+            assert io.poll() == ([], [])  # raises if a job crashed
+    assert io.flush(timeout_s=WAIT_S)
+    assert io.poll() == ([], [])
+    s = io.stats()
+    io.close()
+    assert store.overlaps == 0
+    for key, last in newest.items():
+        numbers = store.numbers(key)
+        assert numbers == sorted(numbers), f"an older snapshot of {key} was written later"
+        assert numbers[-1] == last
+    with store.guard:
+        names = {name for name, _, _ in store.log}
+    assert URGENT_SAVER_NAME in names and names - {URGENT_SAVER_NAME}  # both kinds wrote
+    assert s.urgent_saves >= 1
+    assert s.saves_requested == s.saves_completed == 2000 and s.saves_failed == 0
+    assert s.save_backlog_bytes == 0 and s.pending_saves == 0
+    fresh = FileChunkStore(tmp_path / "map")
+    assert fresh.keys() == set(keys)
+    for key, last in newest.items():
+        assert_same(file_cells(fresh, key), numbered(key, last, cells))
+
+
+def test_a_failed_save_is_not_retried_by_the_urgent_saver(tmp_path: Path) -> None:
+    """A failed snapshot stays counted (it holds memory) and keeps the backlog over the
+    bound, but the urgent saver does not spin on it: it writes the other keys, and the
+    failed one is written again only when retried."""
+    gate = threading.Event()
+    gate.set()
+    bad: ChunkKey = (3, 3, 3)
+    fail = threading.Event()
+    fail.set()
+    attempts: list[ChunkKey] = []
+
+    class FailingStore(GatedStore):
+        def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
+            attempts.append(key)
+            if key == bad and fail.is_set():
+                raise OSError(28, "No space left on device")
+            return super().write(key, data, now_ns)
+
+    store = FailingStore(tmp_path / "map", gate)
+    io = ChunkIO(store, CS, num_save_threads=1, max_save_backlog_bytes=SNAPSHOT_BYTES // 2)
+    io.submit_save(bad, numbered(bad, 1))
+    assert io.flush(timeout_s=WAIT_S) is False
+    _, failures = io.poll()
+    assert [f.key for f in failures] == [bad]
+    others: list[ChunkKey] = [(i, 1, 0) for i in range(8)]
+    for number, key in enumerate(others, start=2):
+        io.submit_save(key, numbered(key, number))
+    assert io.flush(timeout_s=WAIT_S) is False  # only the failed key is left
+    s = io.stats()
+    assert attempts.count(bad) == 1 and s.saves_failed == 1
+    assert s.save_backlog_bytes == SNAPSHOT_BYTES and s.unsaved_saves == 1
+    assert io.unsaved_keys() == {bad}
+    fail.clear()
+    assert io.retry_failed_saves() == 1
+    assert io.flush(timeout_s=WAIT_S)
+    io.close()
+    assert attempts.count(bad) == 2 and store.numbers(bad) == [1]
+    for number, key in enumerate(others, start=2):
+        assert store.numbers(key) == [number]
+    assert io.stats().save_backlog_bytes == 0
+
+
+def test_bound_validation(tmp_path: Path) -> None:
+    store = FileChunkStore(tmp_path / "v")
+    for bad in (-1, True, 1.5, "64MiB"):
+        with pytest.raises(ValueError, match=r"max_save_backlog_bytes must be an integer >= 0"):
+            ChunkIO(store, CS, max_save_backlog_bytes=bad)  # type: ignore[arg-type]
+    store.close()
+
+
+def test_the_parameter_reaches_the_map_s_io(tmp_path: Path) -> None:
+    """``rolling.asyncio.max_save_backlog_mib`` is the bound of the map's ChunkIO; with 0
+    the map still saves every chunk and nothing stays held once it is closed."""
+    params = rolling_params(tmp_path / "map", overrides={"rolling.asyncio.max_save_backlog_mib": 0})
+    assert params.rolling.asyncio.max_save_backlog_bytes == 0
+    with RollingOccupancyMap(params) as rm:
+        assert rm._io is not None and rm._io._max_backlog_bytes == 0
+        for x in np.arange(0.0, 6.0, 0.4):
+            origin = np.array([float(x), 0.05, 0.05])
+            rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+        rm.flush()
+        io = rm.stats().io
+        assert io is not None and io.saves_completed > 0 and io.save_backlog_bytes == 0
+    default = rolling_params(tmp_path / "other")
+    assert default.rolling.asyncio.max_save_backlog_bytes == 64 * 2**20
+    with RollingOccupancyMap(default) as rm:
+        assert rm._io is not None and rm._io._max_backlog_bytes == 64 * 2**20

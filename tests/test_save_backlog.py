@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rolling_bonxai.chunk_io import URGENT_SAVER_NAME, ChunkCells, ChunkIO
+from rolling_bonxai.chunk_io import URGENT_SAVER_NAME, ChunkCells, ChunkIO, UnsavedChunksError
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
@@ -166,7 +166,8 @@ def test_one_key_never_runs_on_two_threads_under_contention(tmp_path: Path) -> N
     """The bound is one small snapshot, so the urgent saver keeps taking waiting keys while
     two shard threads drain theirs. Each key's writes stay in order and one at a time, and
     nothing is lost. The shard threads are held until the urgent saver wrote once, so both
-    kinds of thread certainly write."""
+    kinds of thread certainly write; a flush every few saves lets them race for the keys
+    (without the claims they would drain one key's list at once: overlaps, lost ops)."""
     urgent_wrote = threading.Event()
 
     class FirstUrgentStore(GatedStore):
@@ -193,7 +194,8 @@ def test_one_key_never_runs_on_two_threads_under_contention(tmp_path: Path) -> N
         key = keys[number % len(keys)] if number % 3 else keys[0]  # key 0 is hot
         io.submit_save(key, numbered(key, number, cells))
         newest[key] = number
-        if number % 500 == 0:
+        if number % 5 == 0:  # the savers and the urgent one work at once while we wait
+            assert io.flush(timeout_s=WAIT_S)
             assert io.poll() == ([], [])  # raises if a job crashed
     assert io.flush(timeout_s=WAIT_S)
     assert io.poll() == ([], [])
@@ -256,6 +258,49 @@ def test_a_failed_save_is_not_retried_by_the_urgent_saver(tmp_path: Path) -> Non
     for number, key in enumerate(others, start=2):
         assert store.numbers(key) == [number]
     assert io.stats().save_backlog_bytes == 0
+
+
+def test_the_urgent_saver_skips_jobs_queued_before_a_failure(tmp_path: Path) -> None:
+    """A save queued behind a write that then fails waits for a retry, as on the shard:
+    the urgent saver, finding that save's job later, skips it."""
+    bad, urgent_key, other = (0, 0, 7), (1, 0, 7), (2, 0, 7)
+    gates = {bad: threading.Event(), urgent_key: threading.Event()}
+    inside = {bad: threading.Event(), urgent_key: threading.Event()}
+    attempts: list[ChunkKey] = []
+
+    class KeyGatedStore(FileChunkStore):
+        def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
+            attempts.append(key)
+            if key in gates:
+                inside[key].set()
+                if not gates[key].wait(WAIT_S):
+                    raise RuntimeError("the test never opened the gate")
+            if key == bad:
+                raise OSError(28, "No space left on device")
+            return super().write(key, data, now_ns)
+
+    store = KeyGatedStore(tmp_path / "map")
+    bound = 3 * SNAPSHOT_BYTES // 2
+    io = ChunkIO(store, CS, num_save_threads=1, max_save_backlog_bytes=bound)
+    io.submit_save(bad, numbered(bad, 1))  # under the bound: the shard thread takes it
+    assert inside[bad].wait(WAIT_S)
+    io.submit_save(urgent_key, numbered(urgent_key, 2))  # over it: the urgent saver
+    assert inside[urgent_key].wait(WAIT_S)
+    io.submit_save(other, numbered(other, 3))  # queued: keeps the next job in the list
+    io.submit_save(bad, numbered(bad, 4))  # queued behind the write that will fail
+    gates[bad].set()
+    wait_until(lambda: io.stats().saves_failed == 1)
+    gates[urgent_key].set()  # the urgent saver goes on: other, then bad's second job
+    assert io.flush(timeout_s=WAIT_S) is False
+    assert attempts.count(bad) == 1  # not run again: it waits for a retry
+    assert io.unsaved_keys() == {bad}
+    assert store.contains(urgent_key) and store.contains(other)
+    s = io.stats()
+    assert s.save_backlog_bytes == 2 * SNAPSHOT_BYTES  # both snapshots of bad are held
+    assert s.urgent_saves >= 1
+    with pytest.raises(UnsavedChunksError, match=r"\(0, 0, 7\): \[Errno 28\] No space left"):
+        io.close()
+    assert attempts.count(bad) == 2  # close() gave it one more attempt, with the newest
 
 
 def test_bound_validation(tmp_path: Path) -> None:

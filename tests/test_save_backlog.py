@@ -6,6 +6,8 @@ store makes their writes wait on an event, which stands for that starvation with
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -53,10 +55,21 @@ class GatedStore(FileChunkStore):
         self.inside: dict[ChunkKey, int] = {}
         self.overlaps = 0
         self.log: list[tuple[str, ChunkKey, int]] = []
+        self.niceness: dict[str, int] = {}  # thread name -> its nice value when it worked
+
+    def _note_niceness(self) -> None:
+        nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        with self.guard:
+            self.niceness[threading.current_thread().name] = nice
+
+    def read(self, key: ChunkKey, now_ns: int) -> bytes:
+        self._note_niceness()
+        return super().read(key, now_ns)
 
     def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
         number = int(decode_cells(data).logodds[0])
         name = threading.current_thread().name
+        self._note_niceness()
         with self.guard:
             self.inside[key] = self.inside.get(key, 0) + 1
             self.overlaps += self.inside[key] > 1
@@ -108,6 +121,7 @@ def test_backlog_over_the_bound_is_drained_by_the_urgent_saver(tmp_path: Path) -
     wait_until(lambda: io.stats().save_backlog_bytes <= bound)
     s = io.stats()
     assert s.save_backlog_bytes == 2 * SNAPSHOT_BYTES
+    assert bound < s.peak_save_backlog_bytes <= 7 * SNAPSHOT_BYTES
     assert io.pending_saves() == {k0, k5}
     with store.guard:
         urgent = [(k, n) for name, k, n in store.log if name == URGENT_SAVER_NAME]
@@ -122,6 +136,21 @@ def test_backlog_over_the_bound_is_drained_by_the_urgent_saver(tmp_path: Path) -
     gate.set()  # the shard thread runs again and writes what is left
     assert io.flush(timeout_s=WAIT_S)
     assert io.poll() == ([], [])
+    assert io.request_load(k1, 1.0) and io.wait_for_loads(timeout_s=WAIT_S)  # from disk
+    loads, _ = io.poll()
+    assert [r.source for r in loads] == ["disk"]
+    if sys.platform.startswith("linux"):  # savers at 19; loaders and the urgent one at 5
+        base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        by_kind = {
+            name.rsplit("_", 1)[0]: nice
+            for name, nice in store.niceness.items()
+            if name.startswith("rolling-bonxai-")  # not this test's own reads
+        }
+        assert by_kind == {
+            "rolling-bonxai-save-0": max(19, base),
+            URGENT_SAVER_NAME: max(5, base),
+            "rolling-bonxai-load": max(5, base),
+        }
     io.close()
     assert store.overlaps == 0
     for key, last in newest.items():

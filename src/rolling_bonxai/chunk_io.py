@@ -327,8 +327,9 @@ class IOStats:
     ``load_seconds`` and ``save_seconds`` sum worker wall time (decode + read, encode +
     write), so ``bytes_read / load_seconds`` is a per-worker throughput in B/s.
     ``save_backlog_bytes`` is the memory held by snapshots waiting for the disk (queued,
-    being written or failed); ``urgent_saves`` counts the disk operations (writes and
-    set-asides) the urgent saver ran because that backlog was over its bound: backpressure.
+    being written or failed), ``peak_save_backlog_bytes`` its highest value so far;
+    ``urgent_saves`` counts the disk operations (writes and set-asides) the urgent saver ran
+    because that backlog was over its bound: backpressure.
     """
 
     loads_requested: int
@@ -349,6 +350,7 @@ class IOStats:
     unsaved_saves: int = 0
     retry_rounds: int = 0
     save_backlog_bytes: int = 0
+    peak_save_backlog_bytes: int = 0
     urgent_saves: int = 0
 
 
@@ -472,6 +474,7 @@ class ChunkIO:
         # the backlog and the urgent saver
         self._max_backlog_bytes = bound
         self._backlog_bytes = 0  # sum of _SaveOp.nbytes over every op held in self._keys
+        self._peak_backlog_bytes = 0
         self._submitted: deque[tuple[int, ChunkKey, _KeyOps]] = deque()  # jobs, oldest first
         self._urgent_wake = threading.Condition(self._lock)
         self._urgent_thread: threading.Thread | None = None  # started on first need
@@ -584,6 +587,7 @@ class ChunkIO:
                 unsaved_saves=sum(1 for s in self._keys.values() if s.ops and s.error is not None),
                 retry_rounds=self._retry_rounds,
                 save_backlog_bytes=self._backlog_bytes,
+                peak_save_backlog_bytes=self._peak_backlog_bytes,
                 urgent_saves=self._urgent_saves,
             )
 
@@ -839,6 +843,7 @@ class ChunkIO:
         state.ops.append(op)
         if isinstance(op, _SaveOp):
             self._backlog_bytes += op.nbytes
+            self._peak_backlog_bytes = max(self._peak_backlog_bytes, self._backlog_bytes)
         self._submit_save_job_locked(key)
 
     def _shard(self, key: ChunkKey) -> ThreadPoolExecutor:
@@ -1153,10 +1158,14 @@ class ChunkIO:
             unsaved = {k: s for k, s in self._keys.items() if s.ops}
         stats = self.stats()
         log.info(
-            "chunk I/O closed: %d saves written, %d failed, %d loads cancelled",
+            "chunk I/O closed: %d saves written, %d failed, %d loads cancelled; save backlog "
+            "peak %.1f MiB (bound %.1f MiB), %d operations run by the urgent saver",
             stats.saves_completed,
             stats.saves_failed,
             cancelled,
+            stats.peak_save_backlog_bytes / 2**20,
+            self._max_backlog_bytes / 2**20,
+            stats.urgent_saves,
         )
         if saves_done:  # saves still running after a timeout keep the store (and its lock)
             self._store.close()  # the store's lock is released with the I/O that owned it

@@ -167,6 +167,31 @@ def test_backlog_over_the_bound_is_drained_by_the_urgent_saver(tmp_path: Path) -
     assert io_threads() == []  # close() stopped the urgent saver too
 
 
+def test_a_hot_key_holds_at_most_the_snapshot_being_written_and_the_newest(
+    tmp_path: Path,
+) -> None:
+    """Saves of a key whose write is stuck (its claimant cannot run) replace each other while
+    they wait, so the key's memory stays bounded too; the newest one is written next."""
+    gate = threading.Event()
+    store = GatedStore(tmp_path / "map", gate)
+    io = ChunkIO(store, CS, num_save_threads=1)
+    key: ChunkKey = (4, 0, 0)
+    io.submit_save(key, numbered(key, 1))
+    assert store.shard_waiting.wait(WAIT_S)
+    for number in range(2, 101):
+        io.submit_save(key, numbered(key, number))
+        assert io.stats().save_backlog_bytes == 2 * SNAPSHOT_BYTES
+        assert_same(io.snapshot(key), numbered(key, number))  # loads get the newest
+    gate.set()
+    assert io.flush(timeout_s=WAIT_S)
+    io.close()
+    assert store.numbers(key) == [1, 100]
+    s = io.stats()
+    assert s.saves_requested == s.saves_completed == 100
+    assert s.save_backlog_bytes == 0 and s.peak_save_backlog_bytes == 2 * SNAPSHOT_BYTES
+    assert_same(file_cells(FileChunkStore(tmp_path / "map"), key), numbered(key, 100))
+
+
 def test_block_copies_count_until_the_saver_turns_them_into_cells(tmp_path: Path) -> None:
     """An eviction's block copies count at their size; the saver recounts them as cells."""
     gate = threading.Event()

@@ -16,7 +16,8 @@ it empty, so no queued operation is ever stranded. A job that finds the key clai
 at once: the claimant drains the list. All disk operations of one key therefore run in
 submission order and never two at once, whichever thread runs them. Consecutive saves of
 one key collapse into one write of the newest snapshot, so an older snapshot can never
-overwrite a newer one.
+overwrite a newer one; a save queued behind another that is still waiting replaces it at
+once, so a key holds at most the snapshot being written plus the newest one.
 
 Priorities: loaders run at nice 5 (a load is on the mapping's critical path), the shard
 savers at nice 19, so they never compete with the mapping thread for a core. When mapping
@@ -376,6 +377,7 @@ class UnsavedChunksError(StorageError):
 class _SaveOp:
     cells: ChunkCells
     nbytes: int  # what this snapshot adds to the backlog (see ChunkIO._backlog_bytes)
+    covers: int = 1  # save requests it stands for (older ones it replaced while queued)
 
 
 @dataclass(frozen=True, slots=True)
@@ -389,6 +391,7 @@ class _KeyOps:
 
     ops: deque[_SaveOp | _AsideOp] = field(default_factory=deque)
     owner: int = 0  # the claim of the job draining ``ops`` (0: none); changed under the lock
+    taken: int = 0  # ops at the head the claimant is performing now (never replaced)
     jobs: int = 0  # submitted jobs for this key not yet finished (and an urgent drain)
     failed_seq: int = -1  # jobs submitted at or before this sequence number skip
     error: Exception | None = None  # why the last attempt failed; None if it did not
@@ -840,10 +843,18 @@ class ChunkIO:
         state = self._keys.get(key)
         if state is None:
             state = self._keys[key] = _KeyOps()
-        state.ops.append(op)
         if isinstance(op, _SaveOp):
+            last = state.ops[-1] if len(state.ops) > state.taken else None
+            if isinstance(last, _SaveOp):  # waiting, not being written: the newer replaces it
+                op.covers += last.covers
+                self._backlog_bytes -= last.nbytes
+                state.ops[-1] = op
+            else:
+                state.ops.append(op)
             self._backlog_bytes += op.nbytes
             self._peak_backlog_bytes = max(self._peak_backlog_bytes, self._backlog_bytes)
+        else:
+            state.ops.append(op)
         self._submit_save_job_locked(key)
 
     def _shard(self, key: ChunkKey) -> ThreadPoolExecutor:
@@ -916,6 +927,7 @@ class ChunkIO:
         with self._changed:
             if token and state.owner == token:  # left by an exception inside the drain
                 state.owner = 0
+                state.taken = 0
             state.jobs -= 1
             self._save_jobs -= 1
             self._progress += 1
@@ -942,6 +954,7 @@ class ChunkIO:
                     op: _SaveOp | _AsideOp = state.ops[count - 1]  # newest of the run
                 else:
                     op = head
+                state.taken = count
             start = time.perf_counter()
             error: Exception | None = None
             try:
@@ -950,6 +963,7 @@ class ChunkIO:
                 error = err
             elapsed = time.perf_counter() - start
             with self._lock:
+                state.taken = 0
                 self._save_seconds += elapsed
                 if urgent:
                     self._urgent_saves += 1
@@ -958,8 +972,7 @@ class ChunkIO:
                         done = state.ops.popleft()
                         if isinstance(done, _SaveOp):
                             self._backlog_bytes -= done.nbytes
-                    if isinstance(op, _SaveOp):
-                        self._saves_completed += count
+                            self._saves_completed += done.covers
                     continue
                 state.error = error
                 state.failed_seq = self._seq
@@ -976,10 +989,13 @@ class ChunkIO:
         if self._urgent_thread is None:
             if self._closing:
                 return  # close() gives every key a job; the shards are not starved then
-            self._urgent_thread = threading.Thread(
-                target=self._urgent_loop, name=URGENT_SAVER_NAME, daemon=True
-            )
-            self._urgent_thread.start()
+            thread = threading.Thread(target=self._urgent_loop, name=URGENT_SAVER_NAME, daemon=True)
+            try:
+                thread.start()  # from the mapping thread: it inherits its priority
+            except RuntimeError as err:  # no thread left: the savers still work, slower
+                log.warning("could not start the urgent chunk saver: %s", err)
+                return
+            self._urgent_thread = thread
         self._urgent_wake.notify()
 
     def _pick_urgent_locked(self) -> tuple[ChunkKey, _KeyOps] | None:

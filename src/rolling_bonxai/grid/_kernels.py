@@ -761,8 +761,8 @@ def mark_rays_two_way(
     """Mark rays on two threads: ``0 .. split-1`` into ``touched``, the rest into ``shadow``.
 
     Neither half creates blocks (rays that need one stay for the serial pass) and each half
-    writes only its own arrays, so the outcome does not depend on timing; ``merge_shadow``
-    then ORs the shadow marks into ``touched``.
+    writes only its own arrays, so the outcome does not depend on timing;
+    ``apply_ray_misses`` reads both.
     """
     n_end = endpoints.shape[0]
     for half in prange(2):
@@ -782,35 +782,50 @@ def mark_rays_two_way(
             )[1]  # fmt: skip
 
 
-@njit(cache=True, nogil=True)
-def merge_shadow(
-    touched: np.ndarray,
-    endpoint_mask: np.ndarray,
-    touched_scan: np.ndarray,
-    scan_blocks: np.ndarray,
-    progress: np.ndarray,
-    shadow: np.ndarray,
-    shadow_blocks: np.ndarray,
-    n_shadow_blocks: Int,
-    scan_id: Int,
-) -> None:
-    """OR the shadow marks of ``mark_rays_two_way`` into ``touched`` (serial, per block)."""
-    for j in range(n_shadow_blocks):
-        b = shadow_blocks[j]
-        if touched_scan[b] != scan_id:
-            _begin_block_scan(
-                b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
-            )
-        for w in range(MASK_WORDS):
-            touched[b, w] |= shadow[b, w]
+@njit(cache=True, nogil=True, inline="always")
+def _apply_word_misses(
+    b: Int,
+    w: Int,
+    bits: np.uint64,
+    mask: np.ndarray,
+    logodds: np.ndarray,
+    miss_logodds: Int,
+    clamp_min: Int,
+) -> tuple[Int, Int]:
+    """One miss update for the cells ``bits`` of word ``w`` of block ``b``: (created, changed)."""
+    created = 0
+    changed = 0
+    new_cells = bits & ~mask[b, w]
+    mask[b, w] |= bits
+    while bits:
+        k = _lowest_bit_index(bits)
+        bits &= bits - np.uint64(1)
+        ci = w * 64 + k
+        bit = np.uint64(1) << np.uint64(k)
+        fresh = (new_cells & bit) != 0
+        old = 0 if fresh else logodds[b, ci]
+        new = max(old + miss_logodds, clamp_min)
+        logodds[b, ci] = new
+        if fresh:
+            created += 1
+            changed += 1
+        elif new != old:
+            changed += 1
+    return created, changed
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def apply_ray_misses(
     scan_blocks: np.ndarray,
     n_scan_blocks: Int,
+    shadow_blocks: np.ndarray,
+    n_shadow_blocks: Int,
     touched: np.ndarray,
+    touched_scan: np.ndarray,
     endpoint_mask: np.ndarray,
+    shadow: np.ndarray,
+    shadow_scan: np.ndarray,
+    scan_id: Int,
     mask: np.ndarray,
     logodds: np.ndarray,
     miss_logodds: Int,
@@ -818,36 +833,41 @@ def apply_ray_misses(
 ) -> tuple[Int, Int]:
     """One miss update for every ray-marked, non-endpoint cell of the scan's blocks.
 
-    Blocks are independent, so they are shared out between threads; the result does not
-    depend on the thread count.
+    A cell is ray-marked when its bit is set in ``touched`` or, for blocks whose
+    ``shadow_scan`` is ``scan_id``, in ``shadow`` (the second marking thread's marks, read
+    here instead of being merged first). Every block of either list is updated once: a
+    block in both lists with the first, a block only the second thread marked (it holds no
+    endpoint) with the second. Blocks are independent, so they are shared out between
+    threads; the result does not depend on the thread count.
 
     Returns:
         (cells created, cells created or changed).
     """
     created = 0
     changed = 0
-    for j in prange(n_scan_blocks):
-        b = scan_blocks[j]
-        for w in range(MASK_WORDS):
-            bits = touched[b, w] & ~endpoint_mask[b, w]
-            if bits == 0:
-                continue
-            new_cells = bits & ~mask[b, w]
-            mask[b, w] |= bits
-            while bits:
-                k = _lowest_bit_index(bits)
-                bits &= bits - np.uint64(1)
-                ci = w * 64 + k
-                bit = np.uint64(1) << np.uint64(k)
-                fresh = (new_cells & bit) != 0
-                old = 0 if fresh else logodds[b, ci]
-                new = max(old + miss_logodds, clamp_min)
-                logodds[b, ci] = new
-                if fresh:
-                    created += 1
-                    changed += 1
-                elif new != old:
-                    changed += 1
+    for j in prange(n_scan_blocks + n_shadow_blocks):
+        if j < n_scan_blocks:
+            b = np.int64(scan_blocks[j])
+            marked_by_second = shadow_scan[b] == scan_id
+            for w in range(MASK_WORDS):
+                bits = touched[b, w]
+                if marked_by_second:
+                    bits |= shadow[b, w]
+                bits &= ~endpoint_mask[b, w]
+                if bits:
+                    c, x = _apply_word_misses(b, w, bits, mask, logodds, miss_logodds, clamp_min)
+                    created += c
+                    changed += x
+        else:
+            b = np.int64(shadow_blocks[j - n_scan_blocks])
+            if touched_scan[b] == scan_id:
+                continue  # in the first list too
+            for w in range(MASK_WORDS):
+                bits = shadow[b, w]
+                if bits:
+                    c, x = _apply_word_misses(b, w, bits, mask, logodds, miss_logodds, clamp_min)
+                    created += c
+                    changed += x
     return created, changed
 
 

@@ -207,30 +207,26 @@ def apply_scan(
         ):
             grid.grow(_blocks_wanted(scan, int(progress[1])))
 
+    shadow_count = np.zeros(1, dtype=np.int64)  # blocks the second marking thread listed
     parallel = n_end >= _PARALLEL_MIN_RAYS and numba.get_num_threads() >= 2
     run_serial(endpoints_only=parallel)
     if parallel:
         marking = _ParallelMarking(
             grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo, dirty,
-            progress,
+            progress, shadow_count,
         )  # fmt: skip
         counters[k.COUNT_RAY_VOXELS] += marking.run()
         if np.any(ray_todo):  # rays that reached a missing block: create it, mark again
             _create_missing_blocks(grid, scan, endpoints, ray_todo, n, offset, active, lut_lo)
             counters[k.COUNT_RAY_VOXELS] += marking.run()
         run_serial(endpoints_only=False)  # whatever is left (nothing, unless capacity ran out)
-    touched, endpoint_mask, mask, logodds = grid.apply_arrays
+    a = grid.arrays
     with parallel_launch():
         created, changed = k.apply_ray_misses(
-            grid.scan_scratch[1],
-            int(progress[2]),
-            touched,
-            endpoint_mask,
-            mask,
-            logodds,
-            options.miss_logodds,
-            options.clamp_min_logodds,
-        )
+            a.scan_blocks, int(progress[2]), a.shadow_blocks, int(shadow_count[0]),
+            a.touched, a.touched_scan, a.endpoint_mask, a.shadow, a.shadow_scan, scan_id,
+            a.mask, a.logodds, options.miss_logodds, options.clamp_min_logodds,
+        )  # fmt: skip
     grid.add_cells(int(created))
     counters[k.COUNT_CHANGED] += changed
     return ScanResult(
@@ -243,10 +239,11 @@ def apply_scan(
 class _ParallelMarking:
     """Marks a scan's rays on two threads, as often as asked; ``run`` returns voxels visited.
 
-    Each run marks the rays still ``RAY_CAST`` (split so both threads get half of them) and
-    merges the second thread's marks. Rays that reach a block that does not exist yet are
-    left as they are. The second thread's block list is kept across runs: its rows are reset
-    once per scan, so a later run's marks in a block listed earlier must be merged too.
+    Each run marks the rays still ``RAY_CAST`` (split so both threads get half of them); the
+    first thread marks ``touched``, the second its own ``shadow`` rows, listed in
+    ``shadow_blocks`` (``shadow_count`` of them, kept across runs: a block's shadow row is
+    reset once per scan). ``apply_ray_misses`` reads both. Rays that reach a block that does
+    not exist yet are left as they are.
     """
 
     def __init__(
@@ -262,6 +259,7 @@ class _ParallelMarking:
         lut_lo: NDArray[np.int64],
         dirty: NDArray[np.uint8],
         progress: NDArray[np.int64],
+        shadow_count: NDArray[np.int64],
     ) -> None:
         self._grid = grid
         self._endpoints = endpoints
@@ -270,7 +268,7 @@ class _ParallelMarking:
         self._scan_id = scan_id
         self._filter = (n, offset, active, lut_lo, dirty)
         self._progress = progress
-        self._shadow_count = np.zeros(1, dtype=np.int64)
+        self._shadow_count = shadow_count
 
     def run(self) -> int:
         table, block_coords, logodds, mask, touched, touched_scan, meta = self._grid.kernel_arrays
@@ -290,10 +288,6 @@ class _ParallelMarking:
                 touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
                 shadow, shadow_scan, shadow_blocks, self._shadow_count, visited,
             )  # fmt: skip
-        k.merge_shadow(
-            touched, endpoint_mask, touched_scan, scan_blocks, progress,
-            shadow, shadow_blocks, int(self._shadow_count[0]), self._scan_id,
-        )  # fmt: skip
         dirty |= dirty_shadow
         return int(visited.sum())
 

@@ -232,12 +232,9 @@ class VoxelGrid:
         return a.shadow, a.shadow_scan, a.shadow_blocks
 
     @property
-    def apply_arrays(
-        self,
-    ) -> tuple[NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint64], NDArray[np.int32]]:
-        """(touched, endpoint_mask, mask, logodds) for ``apply_ray_misses``."""
-        a = self._arrays
-        return a.touched, a.endpoint_mask, a.mask, a.logodds
+    def arrays(self) -> _GridArrays:
+        """Every per-block array and the table, by name (valid until the grid next grows)."""
+        return self._arrays
 
     def add_cells(self, count: int) -> None:
         """Account for ``count`` cells a kernel created outside ``meta``."""

@@ -4,6 +4,7 @@ Usage:
     .venv/bin/python benchmarks/bench_latency.py                    # real data, 3 runs
     .venv/bin/python benchmarks/bench_latency.py --workload drive   # synthetic 32x512 drive
     .venv/bin/python benchmarks/bench_latency.py --runs 1 --max-scans 150
+    .venv/bin/python benchmarks/bench_latency.py --rate-hz 10      # paced like a 10 Hz sensor
 
 Workloads:
 
@@ -15,7 +16,8 @@ Workloads:
 
 Each run inserts every scan into a plain ``OccupancyMap`` and into a
 ``RollingOccupancyMap``, scan by scan (which map goes first alternates every scan, so both
-see the same machine load), flat out (no sensor pacing). Per-scan times are wall times of
+see the same machine load), flat out, or paced like a sensor with ``--rate-hz`` (both
+inserts of a scan in one period). Per-scan times are wall times of
 ``insert_point_cloud``. Reported: the median, p95, p99 and worst rolling scan and their
 ratios to the median, the p95 of scans that crossed a chunk border (transitions) against
 the p95 of the others, and rolling / single total time. Figures are medians over the runs;
@@ -75,12 +77,19 @@ def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
 
 def run_side_by_side(
     scans: Scans, args: argparse.Namespace, params: RollingParams, rolling_first: bool
-) -> tuple[list[float], list[float], list[bool], list[float], list[float]]:
-    """Insert every scan into both maps, one after the other, so both see the same load."""
+) -> tuple[list[float], list[float], list[bool], list[float], list[float], dict[str, float]]:
+    """Insert every scan into both maps, one after the other, so both see the same load.
+
+    With ``args.rate_hz`` the pair of inserts of scan ``i`` starts at ``i / rate_hz`` s (a
+    sensor's pace; a pair that overran starts at once), else flat out.
+    """
     single = OccupancyMap(args.resolution, occupancy_options(params))
     single_times, times, moved, integrate, maintenance = [], [], [], [], []
+    start = time.perf_counter()
     with RollingOccupancyMap(params) as rolling:
-        for points, origin in scans:
+        for index, (points, origin) in enumerate(scans):
+            if args.rate_hz > 0:
+                time.sleep(max(0.0, start + index / args.rate_hz - time.perf_counter()))
             for side in ("rolling", "single") if rolling_first else ("single", "rolling"):
                 t0 = time.perf_counter()
                 if side == "single":
@@ -93,7 +102,13 @@ def run_side_by_side(
                 integrate.append(stats.integrate_s)
                 maintenance.append(stats.maintenance_s)
             rolling_first = not rolling_first
-    return single_times, times, moved, integrate, maintenance
+        io = rolling.stats().io
+    saving = {
+        "saves_written": float(io.saves_completed) if io else 0.0,
+        "save_backlog_peak_mib": io.peak_save_backlog_bytes / 2**20 if io else 0.0,
+        "urgent_saves": float(io.urgent_saves) if io else 0.0,
+    }
+    return single_times, times, moved, integrate, maintenance, saving
 
 
 def summarize(
@@ -102,6 +117,7 @@ def summarize(
     moved: list[bool],
     integrate: list[float],
     maintenance: list[float],
+    saving: dict[str, float],
 ) -> dict[str, float]:
     ms = 1e3 * np.asarray(rolling)
     median = float(np.median(ms))
@@ -130,7 +146,7 @@ def summarize(
         else float("nan"),
         "integrate_total_s": float(sum(integrate)),
         "maintenance_total_s": float(sum(maintenance)),
-    }
+    } | saving
 
 
 def iterate_runs(scans: Scans, args: argparse.Namespace) -> Iterator[dict[str, float]]:
@@ -156,6 +172,9 @@ def main() -> None:
     parser.add_argument("--max-range", type=float, help="sensor range, m")
     parser.add_argument("--distance", type=float, default=2000.0, help="drive length, m")
     parser.add_argument("--step", type=float, default=2.0, help="metres between drive scans")
+    parser.add_argument(
+        "--rate-hz", type=float, default=0.0, help="pace the scans at this rate (0: flat out)"
+    )
     parser.add_argument("--json", type=Path, help="write every run's figures here")
     args = parser.parse_args()
     defaults = {"real": (0.05, 4.0, 4, 15.0), "drive": (0.1, 5.0, 2, 8.0)}[args.workload]
@@ -173,7 +192,8 @@ def main() -> None:
     print("machine:", json.dumps(machine_info()))
     print(
         f"config: {args.workload}, {len(scans)} scans, {args.resolution:g} m voxels, "
-        f"{args.chunk_size:g} m chunks, radius {args.radius}, {args.max_range:g} m range, disk on"
+        f"{args.chunk_size:g} m chunks, radius {args.radius}, {args.max_range:g} m range, disk on, "
+        + (f"paced at {args.rate_hz:g} Hz" if args.rate_hz > 0 else "flat out")
     )
     runs = []
     for figures in iterate_runs(scans, args):
@@ -198,6 +218,8 @@ def main() -> None:
     print(f"| rolling / single total time | {med['rolling_over_single']:.2f} | <= 1.1 |")
     print(f"| rolling integrate / maintenance total | {med['integrate_total_s']:.2f} / "
           f"{med['maintenance_total_s']:.2f} s | |")  # fmt: skip
+    print(f"| chunks saved, save backlog peak, urgent saves | {med['saves_written']:.0f}, "
+          f"{med['save_backlog_peak_mib']:.1f} MiB, {med['urgent_saves']:.0f} | |")  # fmt: skip
     if args.json:
         args.json.write_text(
             json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs})

@@ -23,7 +23,7 @@ from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
-from rolling_bonxai.grid.voxel_grid import VoxelGrid
+from rolling_bonxai.grid.voxel_grid import BoxBlocks, VoxelGrid
 from rolling_bonxai.storage.filesystem import QUARANTINE_DIR, FileChunkStore
 from rolling_bonxai.types import ChunkKey
 from tests.conftest import mounted_tmpfs, run_command
@@ -354,6 +354,62 @@ def test_blocked_save_served_from_memory_and_newest_written(
     assert_same(file_cells(store, key), new)
     assert io.stats().saves_completed == 4
     assert io.stats().loads_from_memory == 2
+
+
+def test_a_load_served_from_memory_gets_its_block_rows_off_the_mapping_thread(
+    make_io: Callable[..., ChunkIO], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The merge of a memory-served load needs block rows: a loader thread makes them, and
+    they are kept (the mapping thread's merge does not make them again)."""
+    made_on: list[str] = []
+    from_cells = BoxBlocks.from_cells.__func__  # type: ignore[attr-defined]
+
+    def recording(cls: type[BoxBlocks], voxels: np.ndarray, values: np.ndarray) -> BoxBlocks:
+        made_on.append(threading.current_thread().name)
+        return from_cells(cls, voxels, values)  # type: ignore[no-any-return]
+
+    rng = np.random.default_rng(21)
+    key: Key = (0, 1, -1)
+    snapshot = random_cells(rng, key, 3000)
+    monkeypatch.setattr(BoxBlocks, "from_cells", classmethod(recording))
+    io = make_io()
+    store = _file_store(io)
+    with store._locked(key):  # the save blocks inside the write
+        io.submit_save(key, snapshot)
+        r = load(io, key)
+        assert r.source == "memory" and r.cells is snapshot
+        deadline = time.monotonic() + WAIT_S
+        while not made_on:
+            assert time.monotonic() < deadline, "no loader prepared the block rows"
+            time.sleep(0.001)
+        rows = snapshot.blocks()  # what the mapping thread merges
+    assert io.flush(timeout_s=WAIT_S)
+    assert len(made_on) == 1 and made_on[0].startswith("rolling-bonxai-load")
+    assert snapshot.blocks() is rows
+    lo, hi = CS.chunk_voxel_bounds(key)
+    twin = VoxelGrid()
+    twin.set_blocks(rows)
+    assert_same(ChunkCells(*twin.take_box(lo, hi, remove=False)), snapshot)
+    assert_same(file_cells(store, key), snapshot)
+
+
+def test_block_copies_asked_for_are_kept_when_the_cells_are_made() -> None:
+    """An eviction's copies drop once its cells exist, unless a load asked for them first."""
+    rng = np.random.default_rng(22)
+    key: Key = (1, 0, 0)
+    eager = random_cells(rng, key, 2000)
+    grid = VoxelGrid()
+    grid.set_cells(eager.voxels, eager.logodds)
+    lo, hi = CS.chunk_voxel_bounds(key)
+    dropped = ChunkCells.from_blocks(grid.copy_box(lo, hi), lo, hi)
+    assert dropped.voxels.shape[0] == 2000  # made the cells: the copies go
+    assert dropped.nbytes == dropped.voxels.nbytes + dropped.logodds.nbytes
+    copies = grid.copy_box(lo, hi)
+    kept = ChunkCells.from_blocks(copies, lo, hi)
+    assert kept.blocks() is copies  # a load asked for them
+    assert_same(kept, eager)  # makes the cells
+    assert kept.blocks() is copies
+    assert kept.nbytes == copies.nbytes + kept.voxels.nbytes + kept.logodds.nbytes
 
 
 def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO]) -> None:

@@ -89,3 +89,19 @@ def test_a_scan_whose_load_merges_used_the_budget_takes_no_eviction(
         assert rm.wait_for_loads(timeout_s=30)  # merges what is left
         jump(rm, 0.02)  # nothing merged: at least one chunk, as before
         assert rm.stats().evicting_chunks < waiting
+
+
+def test_a_heavy_scan_does_not_enlarge_the_next_budgets(store_root: Path) -> None:
+    """The maintenance budgets follow the median of the recent updates, not the last one:
+    a scan that was heavy must not hand the next one more transition work."""
+    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+        origin = np.array([0.0, 0.05, 0.05])
+        for _ in range(5):
+            rm.insert_point_cloud(ring_scan(origin, 1.2, n=8), origin)
+        light = list(rm._recent_integrate_s)
+        rm.insert_point_cloud(ring_scan(origin, 1.2, n=20_000), origin)
+        heavy = rm._last_integrate_s
+        assert heavy > max(light)  # 2500x the rays
+        budget = rm._eviction_budget_s()
+        assert budget == rolling_map._EVICTION_SHARE * float(np.median([*light, heavy]))
+        assert budget < rolling_map._EVICTION_SHARE * heavy

@@ -190,7 +190,7 @@ class ChunkCells:
             differ.
     """
 
-    __slots__ = ("_blocks", "_box", "_count", "_lock", "_logodds", "_voxels")
+    __slots__ = ("_blocks", "_box", "_count", "_keep_blocks", "_lock", "_logodds", "_voxels")
 
     def __init__(self, voxels: NDArray[np.int32], logodds: NDArray[np.int32]) -> None:
         vox = _frozen_int32("voxels", voxels, 2)
@@ -205,6 +205,7 @@ class ChunkCells:
         self._box: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
         self._count = int(lo.shape[0])
         self._lock = threading.Lock()
+        self._keep_blocks = False
 
     @classmethod
     def from_blocks(
@@ -217,6 +218,7 @@ class ChunkCells:
         cells._box = (np.asarray(lo, dtype=np.int64).copy(), np.asarray(hi, dtype=np.int64).copy())
         cells._count = blocks.cell_count
         cells._lock = threading.Lock()
+        cells._keep_blocks = False
         return cells
 
     @classmethod
@@ -252,11 +254,12 @@ class ChunkCells:
         return held
 
     def blocks(self) -> BoxBlocks:
-        """The cells as block rows (made once, on first use)."""
+        """The cells as block rows (made once, on first use, and kept from then on)."""
         blocks = self._blocks
-        if blocks is not None:
+        if blocks is not None and self._keep_blocks:
             return blocks
         with self._lock:
+            self._keep_blocks = True  # a load merges them: the saver must not drop them
             if self._blocks is None:
                 voxels, logodds = self._materialized_locked()
                 self._blocks = BoxBlocks.from_cells(voxels, logodds)
@@ -277,9 +280,16 @@ class ChunkCells:
             values.flags.writeable = False
             self._voxels, self._logodds = vox, values
             # The cells replace the copies: a snapshot waiting in the save queue holds one
-            # form only (block rows of a sparse chunk are far larger than its cells).
-            self._blocks = None
+            # form only (block rows of a sparse chunk are far larger than its cells),
+            # unless a load of it asked for the rows.
+            if not self._keep_blocks:
+                self._blocks = None
         return self._voxels, self._logodds
+
+
+def _prepare_blocks(cells: ChunkCells) -> None:
+    """Make (and keep) the block rows of ``cells`` now, on the calling worker."""
+    cells.blocks()
 
 
 @dataclass(frozen=True, slots=True)
@@ -604,7 +614,8 @@ class ChunkIO:
         """Queue a load; higher ``priority`` first, equal priorities in request order.
 
         A key whose save is pending (queued, running or failed) is served from memory: its
-        result is available at the next :meth:`poll` and no disk read happens.
+        result is available at the next :meth:`poll` and no disk read happens (a loader
+        prepares the snapshot's block rows for the merge meanwhile).
 
         Args:
             key: Chunk coordinate (cx, cy, cz).
@@ -636,16 +647,20 @@ class ChunkIO:
             self._loads_requested += 1
             state = self._keys.get(key)
             if state is not None and state.ops:
-                self._finish_load_locked(
-                    LoadResult(key, self._snapshot_locked(key), "memory"), memory=True
-                )
-                return True
-            self._seq += 1
-            entry = (-prio, self._seq, key)
-            self._queued[key] = entry
-            heapq.heappush(self._heap, entry)
-            self._compact_heap_locked()
-            future = self._load_pool.submit(self._load_job)
+                snapshot = self._snapshot_locked(key)
+                self._finish_load_locked(LoadResult(key, snapshot, "memory"), memory=True)
+                if snapshot is None or not len(snapshot):
+                    return True
+                # The merge needs block rows: a loader makes them meanwhile, not the mapping
+                # thread (which takes them, or waits for the rest, when it merges).
+                future = self._load_pool.submit(_prepare_blocks, snapshot)
+            else:
+                self._seq += 1
+                entry = (-prio, self._seq, key)
+                self._queued[key] = entry
+                heapq.heappush(self._heap, entry)
+                self._compact_heap_locked()
+                future = self._load_pool.submit(self._load_job)
         future.add_done_callback(self._job_done)
         return True
 

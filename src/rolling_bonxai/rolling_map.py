@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import logging
 import math
+import statistics
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -79,6 +81,7 @@ _RETRY_S = 1.0  # pause before reading a chunk again after an I/O error
 _REFRESH_PRIORITY = -1e9  # behind every load the window asks for
 _DB_RETRY_S = 0.5  # first pause before a failed save to a database is retried (doubles)
 _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the update time
+_TYPICAL_UPDATES = 31  # updates whose median time sets the maintenance budgets
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 _EVICTION_SHARE = 0.5  # time for evictions per scan, as a share of the update time
 _FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
@@ -293,6 +296,7 @@ class RollingOccupancyMap:
         self._retry_at: dict[ChunkKey, float] = {}  # failed reads: monotonic time to ask again
         self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
+        self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
         # The active-chunk lookup table of the last update and the keys it was built from.
         self._lut: tuple[frozenset[ChunkKey], NDArray[np.int64], NDArray[np.uint8]] | None = None
         self._counters = _Counters()
@@ -434,6 +438,7 @@ class RollingOccupancyMap:
             with self._writing():
                 result = self._integrate(cloud, sensor, range_m)
             self._last_integrate_s = time.perf_counter() - integrate_started
+            self._recent_integrate_s.append(self._last_integrate_s)
             with self._writing():
                 budget_s = self._eviction_budget_s() - merged_s
                 share = 0 if loaded and budget_s <= 0 else self._eviction_share(moved)
@@ -652,7 +657,7 @@ class RollingOccupancyMap:
         return math.ceil(len(self._evicting) / _EVICTION_SPREAD_SCANS)
 
     def _eviction_budget_s(self) -> float:
-        """Time a scan may spend on evictions and load merges: a share of the last update's.
+        """Time a scan may spend on evictions and load merges: a share of a typical update's.
 
         The scan's load merges come out of it first; a scan whose merges used it all takes
         no eviction (unless the backlog is over its bound), any other at least one chunk.
@@ -660,13 +665,22 @@ class RollingOccupancyMap:
         """
         if self._deterministic:
             return math.inf
-        return _EVICTION_SHARE * self._last_integrate_s
+        return _EVICTION_SHARE * self._typical_integrate_s()
+
+    def _typical_integrate_s(self) -> float:
+        """The median time of the recent updates: what the maintenance budgets scale with.
+
+        Not the last update's own time: a heavy scan must not grant the next one a larger
+        share of transition work on top of its own weight.
+        """
+        recent = self._recent_integrate_s
+        return statistics.median(recent) if recent else 0.0
 
     def _merge_finished_loads(self, budget_s: float | None = None) -> int:
         """Promote finished loads that are still wanted; note failed saves.
 
         The reference chunk goes first; the rest within about ``budget_s`` (default: a share
-        of the last update's time, at least one chunk), later ones at the next insert.
+        of a typical update's time, at least one chunk), later ones at the next insert.
 
         Returns:
             The number of chunks promoted.
@@ -678,7 +692,7 @@ class RollingOccupancyMap:
             self._counters.failed_saves += 1
             log.error("saving chunk %s failed (kept in memory): %s", failure.key, failure.error)
         if budget_s is None:
-            budget_s = _MAINTENANCE_SHARE * self._last_integrate_s
+            budget_s = _MAINTENANCE_SHARE * self._typical_integrate_s()
         deadline = time.perf_counter() + budget_s
         reference = self._transitions.reference_chunk
         self._ready.sort(key=lambda r: r.key != reference)

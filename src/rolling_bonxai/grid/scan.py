@@ -211,14 +211,17 @@ def apply_scan(
     parallel = n_end >= _PARALLEL_MIN_RAYS and numba.get_num_threads() >= 2
     run_serial(endpoints_only=parallel)
     if parallel:
-        marking = _ParallelMarking(
-            grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo, dirty,
-            progress, shadow_count,
-        )  # fmt: skip
-        counters[k.COUNT_RAY_VOXELS] += marking.run()
+
+        def mark_in_parallel() -> int:
+            return _mark_rays_in_parallel(
+                grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo,
+                dirty, progress, shadow_count,
+            )  # fmt: skip
+
+        counters[k.COUNT_RAY_VOXELS] += mark_in_parallel()
         if np.any(ray_todo):  # rays that reached a missing block: create it, mark again
             _create_missing_blocks(grid, scan, endpoints, ray_todo, n, offset, active, lut_lo)
-            counters[k.COUNT_RAY_VOXELS] += marking.run()
+            counters[k.COUNT_RAY_VOXELS] += mark_in_parallel()
         run_serial(endpoints_only=False)  # whatever is left (nothing, unless capacity ran out)
     a = grid.arrays
     with parallel_launch():
@@ -236,60 +239,45 @@ def apply_scan(
     )
 
 
-class _ParallelMarking:
-    """Marks a scan's rays on two threads, as often as asked; ``run`` returns voxels visited.
+def _mark_rays_in_parallel(
+    grid: VoxelGrid,
+    endpoints: NDArray[np.int32],
+    origin: NDArray[np.int32],
+    ray_todo: NDArray[np.uint8],
+    scan_id: int,
+    n: int,
+    offset: int,
+    active: NDArray[np.uint8],
+    lut_lo: NDArray[np.int64],
+    dirty: NDArray[np.uint8],
+    progress: NDArray[np.int64],
+    shadow_count: NDArray[np.int64],
+) -> int:
+    """Mark the rays still ``RAY_CAST`` on two threads; returns voxels visited.
 
-    Each run marks the rays still ``RAY_CAST`` (split so both threads get half of them); the
-    first thread marks ``touched``, the second its own ``shadow`` rows, listed in
-    ``shadow_blocks`` (``shadow_count`` of them, kept across runs: a block's shadow row is
-    reset once per scan). ``apply_ray_misses`` reads both. Rays that reach a block that does
-    not exist yet are left as they are.
+    The rays are split so both threads get half of them. The first thread marks
+    ``touched``, the second its own ``shadow`` rows, listed in ``shadow_blocks``
+    (``shadow_count`` of them: keep it across the calls of one scan, a block's shadow row is
+    reset once per scan); ``apply_ray_misses`` reads both. Rays that reach a block that
+    does not exist yet are left as they are.
     """
-
-    def __init__(
-        self,
-        grid: VoxelGrid,
-        endpoints: NDArray[np.int32],
-        origin: NDArray[np.int32],
-        ray_todo: NDArray[np.uint8],
-        scan_id: int,
-        n: int,
-        offset: int,
-        active: NDArray[np.uint8],
-        lut_lo: NDArray[np.int64],
-        dirty: NDArray[np.uint8],
-        progress: NDArray[np.int64],
-        shadow_count: NDArray[np.int64],
-    ) -> None:
-        self._grid = grid
-        self._endpoints = endpoints
-        self._origin = origin
-        self._ray_todo = ray_todo
-        self._scan_id = scan_id
-        self._filter = (n, offset, active, lut_lo, dirty)
-        self._progress = progress
-        self._shadow_count = shadow_count
-
-    def run(self) -> int:
-        table, block_coords, logodds, mask, touched, touched_scan, meta = self._grid.kernel_arrays
-        endpoint_mask, scan_blocks = self._grid.scan_scratch
-        shadow, shadow_scan, shadow_blocks = self._grid.shadow_arrays
-        n, offset, active, lut_lo, dirty = self._filter
-        progress = self._progress
-        dirty_shadow = np.zeros_like(dirty)
-        visited = np.zeros(2, dtype=np.int64)
-        todo = np.flatnonzero(self._ray_todo)
-        split = int(todo[todo.shape[0] // 2]) if todo.shape[0] else 0
-        with parallel_launch():
-            k.mark_rays_two_way(
-                table, block_coords, logodds, mask, meta,
-                self._endpoints, self._origin, self._ray_todo, split, self._scan_id, n, offset,
-                active, lut_lo, dirty, dirty_shadow,
-                touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
-                shadow, shadow_scan, shadow_blocks, self._shadow_count, visited,
-            )  # fmt: skip
-        dirty |= dirty_shadow
-        return int(visited.sum())
+    table, block_coords, logodds, mask, touched, touched_scan, meta = grid.kernel_arrays
+    endpoint_mask, scan_blocks = grid.scan_scratch
+    shadow, shadow_scan, shadow_blocks = grid.shadow_arrays
+    dirty_shadow = np.zeros_like(dirty)
+    visited = np.zeros(2, dtype=np.int64)
+    todo = np.flatnonzero(ray_todo)
+    split = int(todo[todo.shape[0] // 2]) if todo.shape[0] else 0
+    with parallel_launch():
+        k.mark_rays_two_way(
+            table, block_coords, logodds, mask, meta,
+            endpoints, origin, ray_todo, split, scan_id, n, offset,
+            active, lut_lo, dirty, dirty_shadow,
+            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+            shadow, shadow_scan, shadow_blocks, shadow_count, visited,
+        )  # fmt: skip
+    dirty |= dirty_shadow
+    return int(visited.sum())
 
 
 def _create_missing_blocks(

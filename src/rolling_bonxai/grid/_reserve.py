@@ -15,6 +15,12 @@ the scans that wrote new blocks up to 3x slower than 4 KiB pages (see benchmarks
 
 Where a mapping cannot be made (no ``mmap``, strict overcommit refusing the size),
 ``reserve`` returns None and the caller grows by copying, as small grids always do.
+
+The first write of each fresh page is a page fault: about 1.4 us per 4 KiB page here, over
+100 ms for the 300 MB of a cold 5 cm street scan. ``populated_ahead`` moves those faults to
+a second thread while the first creates blocks (``MADV_POPULATE_WRITE``: one system call
+for many pages, contents unchanged, so it is safe beside the writer), for at most a given
+number of rows beyond those in use.
 """
 
 from __future__ import annotations

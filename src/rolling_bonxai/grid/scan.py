@@ -33,7 +33,7 @@ _INT32_LIMIT = 2.0**31
 _PARALLEL_MIN_RAYS = 1024  # below this, marking rays on two threads does not pay
 _PREFAULT_MIN_RAYS = 256  # fewer rays waiting for new blocks: not worth a faulting thread
 _PREFAULT_ROWS_PER_RAY = 2  # the cold street scan makes 2.1 new blocks per ray
-_PREFAULT_MAX_ROWS = 16384  # resident rows beyond the blocks in use: at most ~38 MB
+_PREFAULT_MAX_ROWS = 8192  # resident rows beyond the blocks in use: at most ~19 MB
 
 
 @dataclass(frozen=True, slots=True)

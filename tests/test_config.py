@@ -63,6 +63,7 @@ README_DEFAULTS: dict[str, object] = {
     "rolling.asyncio.num_load_threads": 3,
     "rolling.asyncio.num_save_threads": 1,
     "rolling.asyncio.max_save_backlog_mib": 64,
+    "rolling.asyncio.idle_maintenance": True,
     "server.cleanup_interval_sec": 300.0,
     "stats.enable_stats": True,
     "stats.quick_stats": True,
@@ -166,7 +167,13 @@ def test_defaults_equal_readme_table() -> None:
     assert params.rolling.loading_policy.canonical_name == "neighbourhood"
 
 
-PORT_ONLY_KEYS = frozenset({"rolling.storage.url", "rolling.asyncio.max_save_backlog_mib"})
+PORT_ONLY_KEYS = frozenset(
+    {
+        "rolling.storage.url",
+        "rolling.asyncio.max_save_backlog_mib",
+        "rolling.asyncio.idle_maintenance",
+    }
+)
 """Parameters this port added (the original's README does not list them)."""
 
 
@@ -409,6 +416,8 @@ def test_direct_construction_validates_too() -> None:
         ("rolling.loading_policy.temporal.max_age_s", math.inf, "expected an int"),
         ("rolling.asyncio.enable_io", 0, "expected a bool"),
         ("rolling.asyncio.enable_io", "true", "expected a bool"),
+        ("rolling.asyncio.idle_maintenance", 1, "expected a bool"),
+        ("rolling.asyncio.idle_maintenance", "false", "expected a bool"),
         ("stats.enable_stats", 1, "expected a bool"),
         ("frame_id", 123, "expected a string"),
         ("rolling.storage.full_save_folder_path", None, "expected a string"),
@@ -720,6 +729,7 @@ def _valid_params(draw: st.DrawFn) -> RollingParams:
         "rolling.asyncio.num_load_threads": draw(st.integers(1, 64)),
         "rolling.asyncio.num_save_threads": draw(st.integers(1, 64)),
         "rolling.asyncio.max_save_backlog_mib": draw(st.integers(0, 65_536)),
+        "rolling.asyncio.idle_maintenance": draw(st.booleans()),
         "server.cleanup_interval_sec": draw(st.floats(1e-3, 1e6)),
         "stats.enable_stats": draw(st.booleans()),
         "stats.quick_stats": draw(st.booleans()),

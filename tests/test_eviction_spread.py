@@ -1,4 +1,8 @@
-"""Evictions are spread over scans: a count, a time budget, and a window-sized backlog bound."""
+"""Evictions are spread over scans: a count, a time budget, and a window-sized backlog bound.
+
+These tests look at the backlog a scan leaves, so the idle-maintenance thread (which would
+take it between the scans) is off: ``tests/test_idle_maintenance.py`` covers that thread.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +18,7 @@ from rolling_bonxai.rolling_map import RollingOccupancyMap
 from tests.conftest import ring_scan, rolling_params
 
 Cells = dict[tuple[int, int, int], int]
+NO_IDLE: dict[str, object] = {"rolling.asyncio.idle_maintenance": False}
 
 
 def as_dict(voxels: np.ndarray, values: np.ndarray) -> Cells:
@@ -25,7 +30,7 @@ def jump(rm: RollingOccupancyMap, x: float) -> None:
 
 
 def test_budget_takes_one_chunk_and_the_saver_gets_its_cells(store_root: Path) -> None:
-    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+    with RollingOccupancyMap(rolling_params(store_root, overrides=NO_IDLE)) as rm:
         origin = np.array([0.0, 0.05, 0.05])
         rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
         before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
@@ -47,7 +52,7 @@ def test_budget_takes_one_chunk_and_the_saver_gets_its_cells(store_root: Path) -
 
 
 def test_backlog_over_the_window_is_drained_on_the_transition_scan(store_root: Path) -> None:
-    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+    with RollingOccupancyMap(rolling_params(store_root, overrides=NO_IDLE)) as rm:
         jump(rm, 0.0)
         jump(rm, 40.0)
         assert rm.stats().evicting_chunks == 27
@@ -58,7 +63,9 @@ def test_backlog_over_the_window_is_drained_on_the_transition_scan(store_root: P
 
 
 def test_deterministic_mode_takes_the_whole_share(store_root: Path) -> None:
-    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+    with RollingOccupancyMap(
+        rolling_params(store_root, overrides=NO_IDLE), deterministic=True
+    ) as rm:
         jump(rm, 0.0)
         jump(rm, 40.0)
         assert rm._eviction_budget_s() == math.inf
@@ -71,7 +78,7 @@ def test_a_scan_whose_load_merges_used_the_budget_takes_no_eviction(
 ) -> None:
     """Load merges come out of the eviction budget: a scan that merged loads and has no
     budget left takes no chunk while the backlog is within its bound."""
-    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+    with RollingOccupancyMap(rolling_params(store_root, overrides=NO_IDLE)) as rm:
         origin = np.array([0.0, 0.05, 0.05])
         rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
         jump(rm, 40.0)
@@ -94,7 +101,7 @@ def test_a_scan_whose_load_merges_used_the_budget_takes_no_eviction(
 def test_a_heavy_scan_does_not_enlarge_the_next_budgets(store_root: Path) -> None:
     """The maintenance budgets follow the median of the recent updates, not the last one:
     a scan that was heavy must not hand the next one more transition work."""
-    with RollingOccupancyMap(rolling_params(store_root)) as rm:
+    with RollingOccupancyMap(rolling_params(store_root, overrides=NO_IDLE)) as rm:
         origin = np.array([0.0, 0.05, 0.05])
         for _ in range(5):
             rm.insert_point_cloud(ring_scan(origin, 1.2, n=8), origin)

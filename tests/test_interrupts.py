@@ -145,8 +145,10 @@ def _map(root: Path, target: str) -> RollingOccupancyMap:
     bytecodes of ``_drain_evictions`` (a live map may take fewer chunks when a scan runs
     long, and the step counted in one run would not exist in the next). The load scenario
     needs a live map (its loads must wait, unmerged) and merges them without a budget.
+    The idle-maintenance thread is off: it would take that waiting work between the steps.
     """
-    return RollingOccupancyMap(rolling_params(root), deterministic=target == "_drain_evictions")
+    params = rolling_params(root, overrides={"rolling.asyncio.idle_maintenance": False})
+    return RollingOccupancyMap(params, deterministic=target == "_drain_evictions")
 
 
 def _run(root: Path, target: str, step: int) -> bool:

@@ -15,7 +15,8 @@ The tree mirrors the parameters declared by the original C++ node (SPEC C10.1)::
                               temporal.{radius, age_weightage, max_age_s}
           storage:            full_save_folder_path, url (this port: a database store)
           asyncio:            enable_io, num_load_threads, num_save_threads,
-                              max_save_backlog_mib (this port: the save backlog bound)
+                              max_save_backlog_mib (this port: the save backlog bound),
+                              idle_maintenance (this port: transition work between scans)
         server:        cleanup_interval_sec
         stats:         enable_stats, quick_stats, publish_occupied_voxels, publish_rate
 
@@ -664,6 +665,11 @@ class AsyncIOParams(_Section):
             saver at nice 5 writes the oldest ones, until the backlog is back under it; in
             [0, 65536] (this port; 0: it helps whenever anything waits). It bounds the
             memory of saves when mapping keeps every core busy.
+        idle_maintenance: Do the pending transition work (take deactivated chunks out of
+            memory, merge finished loads) on a background thread between scans, one chunk
+            at a time, so the next scan finds little left (this port; default true). Off:
+            only each scan's own share is done, inside the scan. Never used in
+            deterministic (offline) runs.
     """
 
     _PREFIX: ClassVar[str] = "rolling.asyncio"
@@ -672,6 +678,7 @@ class AsyncIOParams(_Section):
     num_load_threads: int = 3
     num_save_threads: int = 1
     max_save_backlog_mib: int = 64
+    idle_maintenance: bool = True
 
     def __post_init__(self) -> None:
         self._check_types()

@@ -34,7 +34,7 @@ import statistics
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rolling_bonxai._idle import IdleStep, IdleWorker
 from rolling_bonxai._interrupts import deferred_sigint
 from rolling_bonxai._rwlock import ReadWriteLock
 from rolling_bonxai.chunk_io import (
@@ -84,6 +85,7 @@ _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the up
 _TYPICAL_UPDATES = 31  # updates whose median time sets the maintenance budgets
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 _EVICTION_SHARE = 0.5  # time for evictions per scan, as a share of the update time
+_IDLE_POLL_S = 0.02  # idle thread: pause between looks at loads still in flight, seconds
 _FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
@@ -148,6 +150,8 @@ class RollingStats:
     occupancy: OccupancyStats
     io: IOStats | None
     folded_chunks: int = 0  # resident chunks refreshed with another robot's save
+    idle_chunks_evicted: int = 0  # chunks the idle thread took out of memory between scans
+    idle_chunks_merged: int = 0  # finished loads the idle thread merged between scans
 
 
 @dataclass(slots=True)
@@ -159,6 +163,8 @@ class _Counters:
     chunks_loaded: int = 0
     nonfinite_points: int = 0
     folded_chunks: int = 0
+    idle_chunks_evicted: int = 0
+    idle_chunks_merged: int = 0
 
 
 _COUNTER_FIELDS = tuple(_Counters.__dataclass_fields__)
@@ -241,7 +247,9 @@ class RollingOccupancyMap:
             temporal policy); injectable for tests.
         deterministic: wait for every wanted chunk's load before integrating a scan, so the
             same scans give the same map on any machine speed (offline runs: bags, folders,
-            the demo). Off by default: live mapping never waits on the disk.
+            the demo). Off by default: live mapping never waits on the disk. Also turns
+            off the idle-maintenance thread (``rolling.asyncio.idle_maintenance``), whose
+            work depends on timing.
 
     With ``rolling.asyncio.enable_io`` false there is no disk at all: chunks that leave the
     window are forgotten (a sliding local map).
@@ -302,6 +310,11 @@ class RollingOccupancyMap:
         self._counters = _Counters()
         self._closed = False
         self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
+        # Transition work between scans (docs/threads.md); its thread starts after the first
+        # mapping call and is stopped and joined by close().
+        self._idle: IdleWorker | None = None
+        if p.rolling.asyncio.idle_maintenance and not deterministic:
+            self._idle = IdleWorker(self._idle_step, poll_s=_IDLE_POLL_S)
         log.info(
             "rolling map: resolution %.3f m, chunk %.2f m (%d voxels), policy %s, storage %s",
             p.occupancy.resolution,
@@ -331,6 +344,10 @@ class RollingOccupancyMap:
                 yield
             finally:
                 self._lock.release_write()
+
+    def _mapping_call(self) -> AbstractContextManager[None]:
+        """Mark a public call that changes the map: the idle thread yields until it ends."""
+        return self._idle.mapping_call() if self._idle is not None else nullcontext()
 
     # ------------------------------------------------------------------ context
     def __enter__(self) -> RollingOccupancyMap:
@@ -421,7 +438,7 @@ class RollingOccupancyMap:
         range_m = self._params.sensor_model.max_range if max_range is None else max_range
         self._check_reach(cloud, sensor, range_m)
 
-        with deferred_sigint():
+        with deferred_sigint(), self._mapping_call():
             merge_started = time.perf_counter()
             with self._writing():
                 loaded = self._merge_finished_loads(math.inf if self._deterministic else None)
@@ -624,16 +641,45 @@ class RollingOccupancyMap:
             (taken < count and (taken == 0 or time.perf_counter() < deadline))
             or len(self._evicting) > backlog_bound
         ):
-            key, dirty = next(iter(self._evicting.items()))
-            lo, hi = self._coords.chunk_voxel_bounds(key)
-            if dirty and self._io is not None:
-                blocks = self._map.grid.copy_box(lo, hi)  # cells are worked out by the saver
-                self._io.submit_save(key, ChunkCells.from_blocks(blocks, lo, hi))
-                self._evicting[key] = False  # saved; only the removal is left
-                self._counters.chunks_saved += 1
-            self._map.grid.remove_box(lo, hi)
-            del self._evicting[key]
+            self._evict_oldest()
             taken += 1
+
+    def _evict_oldest(self) -> None:
+        """Take the oldest deactivated chunk out of the grid (one step of the drain)."""
+        key, dirty = next(iter(self._evicting.items()))
+        lo, hi = self._coords.chunk_voxel_bounds(key)
+        if dirty and self._io is not None:
+            blocks = self._map.grid.copy_box(lo, hi)  # cells are worked out by the saver
+            self._io.submit_save(key, ChunkCells.from_blocks(blocks, lo, hi))
+            self._evicting[key] = False  # saved; only the removal is left
+            self._counters.chunks_saved += 1
+        self._map.grid.remove_box(lo, hi)
+        del self._evicting[key]
+
+    def _idle_step(self) -> IdleStep:
+        """One chunk of the transition work a scan left, on the idle thread (docs/threads.md).
+
+        Under the write lock, and only while no mapping call runs or waits: a finished load
+        still wanted is merged first (the map needs it), else the oldest deactivated chunk
+        is taken out of memory. The in-scan budgeted work is unchanged: this only takes
+        what is still left when the next scan comes.
+
+        Returns:
+            ``"worked"`` after one chunk, ``"waiting"`` when only loads in flight are left,
+            ``"idle"`` when nothing is left or a mapping call wants the lock.
+        """
+        with self._writing():
+            if self._closed or self._idle is None or self._idle.yield_requested:
+                return "idle"
+            merged = self._merge_finished_loads(0.0)  # at most one wanted chunk
+            if merged:
+                self._counters.idle_chunks_merged += merged
+                return "worked"
+            if self._evicting:
+                self._evict_oldest()
+                self._counters.idle_chunks_evicted += 1
+                return "worked"
+            return "waiting" if self._pending or self._ready else "idle"
 
     def _eviction_backlog_bound(self) -> int:
         """Most deactivated chunks whose cells may wait in the grid.
@@ -894,6 +940,8 @@ class RollingOccupancyMap:
             occupancy=occupancy,
             io=io,
             folded_chunks=counters.folded_chunks,
+            idle_chunks_evicted=counters.idle_chunks_evicted,
+            idle_chunks_merged=counters.idle_chunks_merged,
         )
 
     def wait_for_loads(self, timeout_s: float | None = None) -> bool:
@@ -905,11 +953,12 @@ class RollingOccupancyMap:
             False if the timeout expired first.
         """
         self._check_open()
-        done = True
-        if self._io is not None:
-            done = self._io.wait_for_loads(timeout_s=timeout_s)
-        with self._writing():
-            self._merge_finished_loads(math.inf)
+        with self._mapping_call():
+            done = True
+            if self._io is not None:
+                done = self._io.wait_for_loads(timeout_s=timeout_s)
+            with self._writing():
+                self._merge_finished_loads(math.inf)
         return done
 
     def make_resident(
@@ -959,14 +1008,17 @@ class RollingOccupancyMap:
             for y in range(c_lo[1], c_hi[1] + 1)
             for z in range(c_lo[2], c_hi[2] + 1)
         ]
-        ctx = self._context(self._coords.chunk_center(self.current_chunk))
-        self._pinned.update(keys)
-        self._wanted.update(keys)
-        for key in keys:
-            self._bring_in(key, _REFERENCE_PRIORITY, ctx)
-        if wait and self._io is not None:
-            self._io.wait_for_loads(timeout_s=timeout_s)
-            self._merge_finished_loads(math.inf)
+        with self._mapping_call():
+            with self._writing():
+                ctx = self._context(self._coords.chunk_center(self.current_chunk))
+                self._pinned.update(keys)
+                self._wanted.update(keys)
+                for key in keys:
+                    self._bring_in(key, _REFERENCE_PRIORITY, ctx)
+            if wait and self._io is not None:
+                self._io.wait_for_loads(timeout_s=timeout_s)
+                with self._writing():
+                    self._merge_finished_loads(math.inf)
         return sorted(keys)
 
     def release_resident(self) -> None:
@@ -975,7 +1027,8 @@ class RollingOccupancyMap:
         Chunks the policy does not want leave memory (saved if dirty) at the next
         transition, as any other chunk would.
         """
-        self._pinned.clear()
+        with self._mapping_call(), self._writing():
+            self._pinned.clear()
 
     def release_memory(self) -> int:
         """Free what memory can be freed without changing any chunk (no chunk turns dirty).
@@ -987,10 +1040,11 @@ class RollingOccupancyMap:
             Bytes of array capacity released.
         """
         self._check_open()
-        before = self._map.grid.reserved_bytes
-        self._drain_evictions(len(self._evicting))
-        self._map.grid.shrink_to_fit()
-        return max(before - self._map.grid.reserved_bytes, 0)
+        with self._mapping_call(), self._writing():
+            before = self._map.grid.reserved_bytes
+            self._drain_evictions(len(self._evicting))
+            self._map.grid.shrink_to_fit()
+            return max(before - self._map.grid.reserved_bytes, 0)
 
     # -------------------------------------------------------------- persistence
     def flush(self, timeout_s: float | None = None) -> bool:
@@ -1000,7 +1054,7 @@ class RollingOccupancyMap:
             True if every save succeeded (always True without I/O).
         """
         self._check_open()
-        with deferred_sigint():
+        with deferred_sigint(), self._mapping_call():
             with self._writing():
                 self._submit_dirty()
             if self._io is None:
@@ -1054,16 +1108,20 @@ class RollingOccupancyMap:
         """
         if self._closed:
             return
-        with deferred_sigint(), self._writing():
-            if self._closed:
-                return
-            errors: dict[ChunkKey, Exception] = {}
-            try:
-                errors = self._submit_dirty()
-            finally:
-                self._closed = True
-                if self._io is not None:
-                    self._close_io(errors)
+        with deferred_sigint():
+            if self._idle is not None:
+                self._idle.stop()  # joined before the final flush; it never starts again
+            with self._writing():
+                if self._closed:
+                    return
+                errors: dict[ChunkKey, Exception] = {}
+                try:
+                    errors = self._submit_dirty()
+                finally:
+                    self._closed = True
+                    if self._io is not None:
+                        self._close_io(errors)
+            self._raise_idle_error()
 
     def save_unsaved(self, folder: Path | str) -> frozenset[ChunkKey]:
         """Write the chunks a failed :meth:`close` kept in memory into a local folder store.
@@ -1127,6 +1185,9 @@ class RollingOccupancyMap:
             raise UnsavedChunksError(message, frozenset(errors))
 
     def __del__(self) -> None:
+        idle = getattr(self, "_idle", None)
+        if idle is not None:
+            idle.signal_stop()
         dirty = sum(getattr(self, "_active", {}).values())
         if not getattr(self, "_closed", True) and dirty:
             log.warning(
@@ -1138,6 +1199,22 @@ class RollingOccupancyMap:
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError("this RollingOccupancyMap is closed")
+        self._raise_idle_error()
+
+    def _raise_idle_error(self) -> None:
+        """Raise, on the calling (mapping) thread, what ended the idle thread, once.
+
+        The map's state is consistent after any prefix of a chunk's step, so the work is
+        taken up again by the next scan (and by the idle thread, which starts again).
+        """
+        error = self._idle.take_error() if self._idle is not None else None
+        if error is not None:
+            error.add_note(
+                "raised by the idle-maintenance thread between two map calls; nothing was "
+                "lost, the next call resumes the work (rolling.asyncio.idle_maintenance: "
+                "false turns the thread off)"
+            )
+            raise error
 
 
 def _search_radius(policy: LoadingPolicy, current: ChunkKey) -> int:

@@ -1,0 +1,328 @@
+"""Idle maintenance: the transition work a scan leaves is done between scans, one chunk a step.
+
+Real maps, files and threads. No timing thresholds: waits are hang guards only, and the one
+ordering test holds the idle thread inside a chunk's step with an Event.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from rolling_bonxai._idle import THREAD_NAME
+from rolling_bonxai.config import RollingParams, params_from_dict
+from rolling_bonxai.errors import StorageError
+from rolling_bonxai.grid.bonxai_format import decode_cells
+from rolling_bonxai.rolling_map import RollingOccupancyMap, UpdateStats, _Integrated
+from rolling_bonxai.storage.base import ChunkStore
+from rolling_bonxai.types import ChunkKey
+from tests.conftest import ring_scan, rolling_params
+
+Cells = dict[tuple[int, int, int], int]
+HANG_S = 60.0  # hang guard only: every wait below ends long before on any machine
+ORIGIN = np.array([0.0, 0.05, 0.05])
+
+
+def params(root: Path | None, *, idle: bool = True) -> RollingParams:
+    return rolling_params(root, overrides={"rolling.asyncio.idle_maintenance": idle})
+
+
+def as_dict(voxels: NDArray[np.int32], values: NDArray[np.int32]) -> Cells:
+    return {(int(v[0]), int(v[1]), int(v[2])): int(x) for v, x in zip(voxels, values, strict=True)}
+
+
+def wait_until(condition: Callable[[], bool], what: str) -> None:
+    """Poll ``condition`` until it holds; fail (never hang) after ``HANG_S``."""
+    deadline = time.monotonic() + HANG_S
+    while not condition():
+        assert time.monotonic() < deadline, f"still not {what} after {HANG_S:g} s"
+        time.sleep(0.002)
+
+
+def jump(rm: RollingOccupancyMap, x: float) -> UpdateStats:
+    return rm.insert_point_cloud(np.zeros((0, 3)), (x, 0.05, 0.05))
+
+
+def idle_threads() -> set[threading.Thread]:
+    """Live idle-maintenance threads (of this test's maps and of any other still open)."""
+    return {t for t in threading.enumerate() if t.name == THREAD_NAME and t.is_alive()}
+
+
+@pytest.fixture
+def no_thread_left() -> Iterator[None]:
+    """The test leaves no idle thread behind (others' maps may still hold theirs)."""
+    before = idle_threads()
+    yield
+    assert idle_threads() <= before
+
+
+def stored_cells(store: ChunkStore) -> dict[ChunkKey, Cells]:
+    out: dict[ChunkKey, Cells] = {}
+    for key in store.keys():  # noqa: SIM118 (a store, not a dict)
+        decoded = decode_cells(store.read(key, 0))
+        out[key] = as_dict(decoded.voxels, decoded.logodds)
+    return out
+
+
+def test_paced_scans_leave_the_transition_work_to_the_idle_thread(store_root: Path) -> None:
+    with RollingOccupancyMap(params(store_root)) as rm:
+        rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+        before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+        away = jump(rm, 40.0)  # deactivates all 27 chunks; the transition scan takes none
+        assert away.transition and away.chunks_evicted == 27
+        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained without a scan")
+        stats = rm.stats()
+        assert stats.idle_chunks_evicted == 27  # all of them by the idle thread
+        nxt = jump(rm, 40.01)
+        assert not nxt.transition and nxt.chunks_evicted == 0 and nxt.chunks_loaded == 0
+        assert rm.stats().idle_chunks_evicted == 27 and rm.stats().evicting_chunks == 0
+        assert rm.flush(timeout_s=HANG_S)
+        store = rm.store
+        assert store is not None
+        saved = stored_cells(store)
+        for key, cells in before.items():  # the idle thread's saves reached the disk
+            if cells:
+                assert saved[key] == cells, key
+        assert sum(map(len, before.values())) > 300
+
+        back = jump(rm, 0.0)  # the saved chunks are requested again
+        assert back.transition and back.loads_requested > 0 and back.chunks_loaded == 0
+        wait_until(lambda: rm.stats().pending_loads == 0, "merged without a scan")
+        assert rm.stats().idle_chunks_merged == back.loads_requested
+        nxt = jump(rm, 0.01)
+        assert nxt.chunks_loaded == 0  # nothing was left to merge
+        for key, cells in before.items():
+            assert as_dict(*rm.chunk_cells(key)) == cells, key
+
+
+class GatedMap(RollingOccupancyMap):
+    """Holds the idle thread inside its first chunk step once armed; logs who did what."""
+
+    def __init__(self, p: RollingParams) -> None:
+        super().__init__(p)
+        self.armed = False
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.events: list[str] = []
+
+    def _evict_oldest(self) -> None:
+        if threading.current_thread().name == THREAD_NAME:
+            self.events.append("idle")
+            if self.armed:
+                self.armed = False
+                self.entered.set()
+                assert self.release.wait(HANG_S)
+        else:
+            self.events.append("scan")
+        super()._evict_oldest()
+
+    def _integrate(
+        self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
+    ) -> _Integrated:
+        self.events.append("integrate")
+        return super()._integrate(cloud, sensor, range_m)
+
+    def _drain_evictions(self, count: int, budget_s: float = float("inf")) -> None:
+        super()._drain_evictions(count, budget_s)
+        if threading.current_thread().name != THREAD_NAME:
+            self.events.append("drained")
+
+
+def test_an_insert_waits_for_at_most_the_one_chunk_under_way(store_root: Path) -> None:
+    rm = GatedMap(params(store_root))
+    with rm:
+        rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+        rm.armed = True
+        jump(rm, 40.0)  # 27 chunks to take out: the idle thread starts on the first
+        assert rm.entered.wait(HANG_S)
+        start = len(rm.events) - 1
+        assert rm.events[start:] == ["idle"]
+        results: list[UpdateStats] = []
+        insert = threading.Thread(target=lambda: results.append(jump(rm, 40.01)))
+        insert.start()
+        assert rm._idle is not None
+        wait_until(lambda: rm._idle is not None and rm._idle.yield_requested, "announced")
+        assert "integrate" not in rm.events[start:]  # the insert waits for the chunk...
+        rm.release.set()
+        insert.join(HANG_S)
+        assert not insert.is_alive() and len(results) == 1
+        log = rm.events[start:]
+        end = log.index("drained")
+        # ... and only for it: no second idle chunk before the insert's own steps ended.
+        assert log[:2] == ["idle", "integrate"]
+        assert set(log[2:end]) <= {"scan"} and len(log[2:end]) >= 1
+        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the insert")
+        stats = rm.stats()
+        assert stats.idle_chunks_evicted == 27 - (end - 2)
+        assert rm.events.count("idle") == stats.idle_chunks_evicted
+
+
+def test_idle_maintenance_does_not_change_the_map(tmp_path: Path) -> None:
+    """The same scans with and without the idle thread give the same cells, in memory and
+    on disk (a straight drive: no chunk comes back, so no result depends on load timing)."""
+    results = []
+    for idle in (True, False):
+        root = tmp_path / f"idle-{idle}"
+        with RollingOccupancyMap(params(root, idle=idle)) as rm:
+            for i, x in enumerate(np.arange(0.0, 9.0, 0.3)):
+                origin = np.array([x, 0.05, 0.05])
+                rm.insert_point_cloud(ring_scan(origin, 1.2, n=200, seed=i), origin)
+                if idle:  # paced: the idle thread empties the backlog between scans
+                    wait_until(lambda: rm.stats().evicting_chunks == 0, "drained")
+            assert rm.flush(timeout_s=HANG_S)
+            stats = rm.stats()
+            assert (stats.idle_chunks_evicted > 0) == idle
+            memory = as_dict(*rm.cells())
+            store = rm.store
+            assert store is not None
+            results.append((memory, stored_cells(store), sorted(rm.active_chunks())))
+    with_idle, without = results
+    assert with_idle == without
+    assert len(with_idle[1]) > 20 and sum(map(len, with_idle[1].values())) > 1000
+
+
+def test_close_with_a_backlog_saves_everything_and_joins_the_thread(
+    store_root: Path, no_thread_left: None
+) -> None:
+    rm = RollingOccupancyMap(params(store_root))
+    rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+    before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+    jump(rm, 40.0)  # 27 chunks to take out; the idle thread is at it while close() comes
+    assert rm._idle is not None
+    thread = rm._idle.thread
+    assert thread is not None and thread.name == THREAD_NAME
+    rm.close()
+    assert not thread.is_alive()
+    store = rm.store
+    assert store is not None
+    saved = stored_cells(store)
+    for key, cells in before.items():
+        if cells:
+            assert saved[key] == cells, key
+    with pytest.raises(RuntimeError, match="closed"):
+        jump(rm, 0.0)
+    assert rm._idle.thread is thread  # a call on a closed map starts nothing
+
+
+def test_deterministic_mode_and_the_off_switch_have_no_thread(
+    store_root: Path, no_thread_left: None
+) -> None:
+    before = idle_threads()
+    for p, deterministic in ((params(store_root), True), (params(None, idle=False), False)):
+        with RollingOccupancyMap(p, deterministic=deterministic) as rm:
+            rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+            jump(rm, 40.0)
+            jump(rm, 40.01)
+            assert rm._idle is None and idle_threads() <= before
+            assert rm.stats().idle_chunks_evicted == 0 == rm.stats().idle_chunks_merged
+
+
+def test_the_config_switch_reaches_the_map(tmp_path: Path, no_thread_left: None) -> None:
+    before = idle_threads()
+    p = params_from_dict(
+        {
+            "rolling": {
+                "asyncio": {
+                    "idle_maintenance": False,
+                    "enable_io": True,
+                },
+                "storage": {"full_save_folder_path": str(tmp_path / "map")},
+            }
+        }
+    )
+    assert p.rolling.asyncio.idle_maintenance is False
+    with RollingOccupancyMap(p) as rm:
+        jump(rm, 0.0)
+        assert rm._idle is None and idle_threads() <= before
+    with RollingOccupancyMap(RollingParams()) as rm:  # on by default, started by a scan
+        assert rm._idle is not None and rm._idle.thread is None
+        jump(rm, 0.0)
+        assert rm._idle.thread is not None
+
+
+class FailingMap(RollingOccupancyMap):
+    """Its idle thread's first chunk step fails, as a full disk would."""
+
+    failed = False
+
+    def _evict_oldest(self) -> None:
+        if threading.current_thread().name == THREAD_NAME and not self.failed:
+            self.failed = True
+            raise StorageError("could not queue the save: the disk is full")
+        super()._evict_oldest()
+
+
+def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
+    store_root: Path, no_thread_left: None
+) -> None:
+    rm = FailingMap(params(store_root))
+    rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+    before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+    jump(rm, 40.0)
+    wait_until(lambda: rm.failed, "failed")
+    assert rm._idle is not None
+    thread = rm._idle.thread
+    assert thread is not None
+    thread.join(HANG_S)
+    assert not thread.is_alive()
+    with pytest.raises(StorageError, match="disk is full") as caught:
+        jump(rm, 40.01)
+    assert any("idle-maintenance thread" in note for note in caught.value.__notes__)
+    jump(rm, 40.02)  # raised once; the work goes on, the thread starts again
+    wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the error")
+    rm.close()
+    assert rm._idle.thread is not None and not rm._idle.thread.is_alive()
+    store = rm.store
+    assert store is not None
+    saved = stored_cells(store)
+    for key, cells in before.items():  # the failed step lost nothing
+        if cells:
+            assert saved[key] == cells, key
+
+
+@pytest.mark.skipif(
+    threading.current_thread() is not threading.main_thread(), reason="needs the main thread"
+)
+def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
+    store_root: Path, no_thread_left: None
+) -> None:
+    """SIGINT lands while the main thread's insert waits for the idle thread's chunk: the
+    insert completes, then KeyboardInterrupt; the map stays sound and saves everything."""
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    rm = GatedMap(params(store_root))
+    with rm:
+        rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+        before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+        rm.armed = True
+        jump(rm, 40.0)
+        assert rm.entered.wait(HANG_S)
+        assert rm._idle is not None
+        idle = rm._idle
+
+        def interrupt() -> None:
+            wait_until(lambda: idle.yield_requested, "announced")
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # not a threshold: the release may come at any time
+            rm.release.set()
+
+        helper = threading.Thread(target=interrupt)
+        helper.start()
+        with pytest.raises(KeyboardInterrupt):
+            jump(rm, 40.01)
+        helper.join(HANG_S)
+        assert "drained" in rm.events  # the insert ran to its end before the interrupt
+        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the interrupt")
+    store = rm.store
+    assert store is not None
+    saved = stored_cells(store)
+    for key, cells in before.items():
+        if cells:
+            assert saved[key] == cells, key

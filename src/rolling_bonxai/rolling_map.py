@@ -24,6 +24,11 @@ query holds it for reading, so a query sees the map between two steps, never ins
 Every multi-step change leaves a consistent state after any prefix of its steps (an
 exception between two steps loses nothing), and on the main thread an insert, a flush and
 ``close`` hold back Ctrl-C until they end (``deferred_sigint``).
+
+Between scans an idle-maintenance thread (``_idle.IdleWorker``) does what is left of steps 1
+and 5, one chunk per write-lock step, and steps aside for every mapping call, so an insert
+waits for at most one chunk (``rolling.asyncio.idle_maintenance``; never in deterministic
+mode).
 """
 
 from __future__ import annotations

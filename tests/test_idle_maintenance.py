@@ -326,3 +326,22 @@ def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
     for key, cells in before.items():
         if cells:
             assert saved[key] == cells, key
+
+
+def test_close_saves_everything_then_raises_an_error_of_the_thread(
+    store_root: Path, no_thread_left: None
+) -> None:
+    rm = FailingMap(params(store_root))
+    rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
+    before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
+    jump(rm, 40.0)
+    wait_until(lambda: rm.failed, "failed")
+    with pytest.raises(StorageError, match="disk is full"):
+        rm.close()
+    rm.close()  # idempotent, raised once
+    store = rm.store
+    assert store is not None
+    saved = stored_cells(store)
+    for key, cells in before.items():
+        if cells:
+            assert saved[key] == cells, key

@@ -15,13 +15,17 @@ Workloads:
   at 0.1 m voxels, 8 m range, 5 m chunks, radius 2, a scan every 2 m.
 
 Each run inserts every scan into a plain ``OccupancyMap`` and into a
-``RollingOccupancyMap``, scan by scan (which map goes first alternates every scan, so both
-see the same machine load), flat out, or paced like a sensor with ``--rate-hz`` (both
-inserts of a scan in one period). Per-scan times are wall times of
-``insert_point_cloud``. Reported: the median, p95, p99 and worst rolling scan and their
-ratios to the median, the p95 of scans that crossed a chunk border (transitions) against
-the p95 of the others, and rolling / single total time. Figures are medians over the runs;
-the 1-minute load average is printed with each run (the machine is shared).
+``RollingOccupancyMap``. Flat out (the default), scan by scan: which map goes first
+alternates every scan, so both see the same machine load, and the rolling map's
+idle-maintenance thread is off (a stream sent flat out has no idle time; the thread would
+work while the single map inserts). Paced like a sensor (``--rate-hz``), each map gets its
+own pass at that pace, as it would live, with the idle thread on; the rolling map's
+leftover work is finished (``release_memory``, ``flush``) before the single map's pass.
+Per-scan times are wall times of ``insert_point_cloud``. Reported: the median, p95, p99
+and worst rolling scan and their ratios to the median, the p95 of scans that crossed a
+chunk border (transitions) against the p95 of the others, and rolling / single total
+time. Figures are medians over the runs; the 1-minute load average is printed with each
+run (the machine is shared).
 """
 
 from __future__ import annotations
@@ -78,35 +82,71 @@ def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
 def run_side_by_side(
     scans: Scans, args: argparse.Namespace, params: RollingParams, rolling_first: bool
 ) -> tuple[list[float], list[float], list[bool], list[float], list[float], dict[str, float]]:
-    """Insert every scan into both maps, one after the other, so both see the same load.
+    """Insert every scan into both maps and time each insert.
 
-    With ``args.rate_hz`` the pair of inserts of scan ``i`` starts at ``i / rate_hz`` s (a
-    sensor's pace; a pair that overran starts at once), else flat out.
+    Flat out, the two maps take turns scan by scan, so both see the same load. A stream
+    sent flat out leaves no idle time between scans, so the rolling map's idle-maintenance
+    thread is off there (it would otherwise work while the single map inserts).
+
+    With ``args.rate_hz`` each map gets a pass of its own at that pace (scan ``i`` at
+    ``i / rate_hz`` s, at once if the last one overran), as it would live: the rolling
+    map's background work then runs in its own idle time, never during the single map's
+    inserts (what is left of it is finished before the single map's pass). The order of
+    the two passes alternates between runs.
     """
+    paced = args.rate_hz > 0
+    if not paced:
+        params = params.with_overrides(**{"rolling.asyncio.idle_maintenance": False})
     single = OccupancyMap(args.resolution, occupancy_options(params))
     single_times, times, moved, integrate, maintenance = [], [], [], [], []
-    start = time.perf_counter()
+
+    def insert_single(points: np.ndarray, origin: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        single.insert_point_cloud(points, origin, args.max_range)
+        single_times.append(time.perf_counter() - t0)
+
+    def insert_rolling(
+        rolling: RollingOccupancyMap, points: np.ndarray, origin: np.ndarray
+    ) -> None:
+        t0 = time.perf_counter()
+        stats = rolling.insert_point_cloud(points, origin)
+        times.append(time.perf_counter() - t0)
+        moved.append(stats.transition)
+        integrate.append(stats.integrate_s)
+        maintenance.append(stats.maintenance_s)
+
+    def pace(start: float, index: int) -> None:
+        time.sleep(max(0.0, start + index / args.rate_hz - time.perf_counter()))
+
     with RollingOccupancyMap(params) as rolling:
-        for index, (points, origin) in enumerate(scans):
-            if args.rate_hz > 0:
-                time.sleep(max(0.0, start + index / args.rate_hz - time.perf_counter()))
+        if paced:
             for side in ("rolling", "single") if rolling_first else ("single", "rolling"):
-                t0 = time.perf_counter()
-                if side == "single":
-                    single.insert_point_cloud(points, origin, args.max_range)
-                    single_times.append(time.perf_counter() - t0)
-                    continue
-                stats = rolling.insert_point_cloud(points, origin)
-                times.append(time.perf_counter() - t0)
-                moved.append(stats.transition)
-                integrate.append(stats.integrate_s)
-                maintenance.append(stats.maintenance_s)
-            rolling_first = not rolling_first
-        io = rolling.stats().io
+                start = time.perf_counter()
+                for index, (points, origin) in enumerate(scans):
+                    pace(start, index)
+                    if side == "single":
+                        insert_single(points, origin)
+                    else:
+                        insert_rolling(rolling, points, origin)
+                if side == "rolling":  # its background work must not overlap the other pass
+                    rolling.release_memory()
+                    rolling.flush()
+        else:
+            for points, origin in scans:
+                if rolling_first:
+                    insert_rolling(rolling, points, origin)
+                    insert_single(points, origin)
+                else:
+                    insert_single(points, origin)
+                    insert_rolling(rolling, points, origin)
+                rolling_first = not rolling_first
+        stats = rolling.stats()
+    io = stats.io
     saving = {
         "saves_written": float(io.saves_completed) if io else 0.0,
         "save_backlog_peak_mib": io.peak_save_backlog_bytes / 2**20 if io else 0.0,
         "urgent_saves": float(io.urgent_saves) if io else 0.0,
+        "idle_chunks": float(stats.idle_chunks_evicted + stats.idle_chunks_merged),
     }
     return single_times, times, moved, integrate, maintenance, saving
 
@@ -220,6 +260,7 @@ def main() -> None:
           f"{med['maintenance_total_s']:.2f} s | |")  # fmt: skip
     print(f"| chunks saved, save backlog peak, urgent saves | {med['saves_written']:.0f}, "
           f"{med['save_backlog_peak_mib']:.1f} MiB, {med['urgent_saves']:.0f} | |")  # fmt: skip
+    print(f"| chunks the idle thread took out or merged | {med['idle_chunks']:.0f} | |")
     if args.json:
         args.json.write_text(
             json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs})

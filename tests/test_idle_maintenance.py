@@ -6,6 +6,7 @@ ordering test holds the idle thread inside a chunk's step with an Event.
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import threading
@@ -51,6 +52,11 @@ def jump(rm: RollingOccupancyMap, x: float) -> UpdateStats:
     return rm.insert_point_cloud(np.zeros((0, 3)), (x, 0.05, 0.05))
 
 
+def gap_used(rm: RollingOccupancyMap) -> bool:
+    """The idle thread took the share of the backlog the last scan left for this gap."""
+    return rm._idle_evictions == 0 or rm.stats().evicting_chunks == 0
+
+
 def idle_threads() -> set[threading.Thread]:
     """Live idle-maintenance threads (of this test's maps and of any other still open)."""
     return {t for t in threading.enumerate() if t.name == THREAD_NAME and t.is_alive()}
@@ -73,17 +79,25 @@ def stored_cells(store: ChunkStore) -> dict[ChunkKey, Cells]:
 
 
 def test_paced_scans_leave_the_transition_work_to_the_idle_thread(store_root: Path) -> None:
+    """Paced scans: each gap takes the next share of the backlog (ceil(waiting / 8), the
+    pace the scans themselves would keep), so no scan takes a chunk out itself."""
     with RollingOccupancyMap(params(store_root)) as rm:
         rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
         before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
         away = jump(rm, 40.0)  # deactivates all 27 chunks; the transition scan takes none
         assert away.transition and away.chunks_evicted == 27
-        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained without a scan")
-        stats = rm.stats()
-        assert stats.idle_chunks_evicted == 27  # all of them by the idle thread
-        nxt = jump(rm, 40.01)
-        assert not nxt.transition and nxt.chunks_evicted == 0 and nxt.chunks_loaded == 0
-        assert rm.stats().idle_chunks_evicted == 27 and rm.stats().evicting_chunks == 0
+        waiting = [rm.stats().evicting_chunks]
+        for i in range(60):
+            wait_until(lambda: gap_used(rm), "the gap's share taken")
+            waiting.append(rm.stats().evicting_chunks)
+            if not waiting[-1]:
+                break
+            nxt = jump(rm, 40.0 + 0.01 * (i + 1))
+            assert not nxt.transition and nxt.chunks_loaded == 0
+        shares = [a - b for a, b in itertools.pairwise(waiting)]
+        assert shares[:3] == [4, 3, 3]  # ceil(27 / 8), ceil(23 / 8), ceil(20 / 8): kept pace
+        assert waiting[-1] == 0
+        assert rm.stats().idle_chunks_evicted == 27  # every one by the idle thread
         assert rm.flush(timeout_s=HANG_S)
         store = rm.store
         assert store is not None
@@ -159,9 +173,9 @@ def test_an_insert_waits_for_at_most_the_one_chunk_under_way(store_root: Path) -
         # ... and only for it: no second idle chunk before the insert's own steps ended.
         assert log[:2] == ["idle", "integrate"]
         assert set(log[2:end]) <= {"scan"} and len(log[2:end]) >= 1
-        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the insert")
+        wait_until(lambda: gap_used(rm), "the next gap's share taken")
         stats = rm.stats()
-        assert stats.idle_chunks_evicted == 27 - (end - 2)
+        assert stats.idle_chunks_evicted > 1
         assert rm.events.count("idle") == stats.idle_chunks_evicted
 
 
@@ -175,8 +189,8 @@ def test_idle_maintenance_does_not_change_the_map(tmp_path: Path) -> None:
             for i, x in enumerate(np.arange(0.0, 9.0, 0.3)):
                 origin = np.array([x, 0.05, 0.05])
                 rm.insert_point_cloud(ring_scan(origin, 1.2, n=200, seed=i), origin)
-                if idle:  # paced: the idle thread empties the backlog between scans
-                    wait_until(lambda: rm.stats().evicting_chunks == 0, "drained")
+                if idle:  # paced: the idle thread takes its share between scans
+                    wait_until(lambda: gap_used(rm), "the gap's share taken")
             assert rm.flush(timeout_s=HANG_S)
             stats = rm.stats()
             assert (stats.idle_chunks_evicted > 0) == idle
@@ -277,7 +291,7 @@ def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
         jump(rm, 40.01)
     assert any("idle-maintenance thread" in note for note in caught.value.__notes__)
     jump(rm, 40.02)  # raised once; the work goes on, the thread starts again
-    wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the error")
+    wait_until(lambda: gap_used(rm), "the gap's share taken after the error")
     rm.close()
     assert rm._idle.thread is not None and not rm._idle.thread.is_alive()
     store = rm.store
@@ -319,7 +333,7 @@ def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
             jump(rm, 40.01)
         helper.join(HANG_S)
         assert "drained" in rm.events  # the insert ran to its end before the interrupt
-        wait_until(lambda: rm.stats().evicting_chunks == 0, "drained after the interrupt")
+        wait_until(lambda: gap_used(rm), "the gap's share taken after the interrupt")
     store = rm.store
     assert store is not None
     saved = stored_cells(store)

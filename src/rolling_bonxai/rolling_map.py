@@ -318,6 +318,7 @@ class RollingOccupancyMap:
         # Transition work between scans (docs/threads.md); its thread starts after the first
         # mapping call and is stopped and joined by close().
         self._idle: IdleWorker | None = None
+        self._idle_evictions = 0  # chunks the gap after the last scan may take out
         if p.rolling.asyncio.idle_maintenance and not deterministic:
             self._idle = IdleWorker(self._idle_step, poll_s=_IDLE_POLL_S)
         log.info(
@@ -463,8 +464,12 @@ class RollingOccupancyMap:
             self._recent_integrate_s.append(self._last_integrate_s)
             with self._writing():
                 budget_s = self._eviction_budget_s() - merged_s
-                share = 0 if loaded and budget_s <= 0 else self._eviction_share(moved)
-                self._drain_evictions(share, budget_s)
+                if self._idle is None:
+                    share = 0 if loaded and budget_s <= 0 else self._eviction_share(moved)
+                    self._drain_evictions(share, budget_s)
+                else:  # the gap after this scan takes the next share; the scan, the rest
+                    self._drain_evictions(self._idle_evictions, budget_s)
+                    self._idle_evictions = self._eviction_share(transition=False)
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -666,8 +671,10 @@ class RollingOccupancyMap:
 
         Under the write lock, and only while no mapping call runs or waits: a finished load
         still wanted is merged first (the map needs it), else the oldest deactivated chunk
-        is taken out of memory. The in-scan budgeted work is unchanged: this only takes
-        what is still left when the next scan comes.
+        is taken out of memory, up to the share of the backlog the last scan left for this
+        gap (``_idle_evictions``: the evictions keep their pace, ``ceil(backlog / 8)`` per
+        scan, so a chunk the robot comes back to soon is still in memory; only the time they
+        are done in moves). The next scan takes whatever the gap left undone.
 
         Returns:
             ``"worked"`` after one chunk, ``"waiting"`` when only loads in flight are left,
@@ -680,8 +687,9 @@ class RollingOccupancyMap:
             if merged:
                 self._counters.idle_chunks_merged += merged
                 return "worked"
-            if self._evicting:
+            if self._evicting and self._idle_evictions > 0:
                 self._evict_oldest()
+                self._idle_evictions -= 1
                 self._counters.idle_chunks_evicted += 1
                 return "worked"
             return "waiting" if self._pending or self._ready else "idle"

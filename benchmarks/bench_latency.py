@@ -18,14 +18,13 @@ Each run inserts every scan into a plain ``OccupancyMap`` and into a
 ``RollingOccupancyMap``. Flat out (the default), scan by scan: which map goes first
 alternates every scan, so both see the same machine load, and the rolling map's
 idle-maintenance thread is off (a stream sent flat out has no idle time; the thread would
-work while the single map inserts). Paced like a sensor (``--rate-hz``), each map gets its
-own pass at that pace, as it would live, with the idle thread on; the rolling map's
-leftover work is finished (``release_memory``, ``flush``) before the single map's pass.
-Per-scan times are wall times of ``insert_point_cloud``. Reported: the median, p95, p99
-and worst rolling scan and their ratios to the median, the p95 of scans that crossed a
-chunk border (transitions) against the p95 of the others, and rolling / single total
-time. Figures are medians over the runs; the 1-minute load average is printed with each
-run (the machine is shared).
+work while the single map inserts). Paced like a sensor (``--rate-hz``), each map takes its
+turn at that pace, half a period apart, each on an idle machine as it would live, with
+the idle thread on. Per-scan times are wall times of ``insert_point_cloud``. Reported:
+the median, p95, p99 and worst rolling scan and their ratios to the median, the p95 of
+scans that crossed a chunk border (transitions) against the p95 of the others, and
+rolling / single total time. Figures are medians over the runs; the 1-minute load average
+is printed with each run (the machine is shared).
 """
 
 from __future__ import annotations
@@ -82,17 +81,14 @@ def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
 def run_side_by_side(
     scans: Scans, args: argparse.Namespace, params: RollingParams, rolling_first: bool
 ) -> tuple[list[float], list[float], list[bool], list[float], list[float], dict[str, float]]:
-    """Insert every scan into both maps and time each insert.
+    """Insert every scan into both maps, taking turns, so both see the same load.
 
-    Flat out, the two maps take turns scan by scan, so both see the same load. A stream
-    sent flat out leaves no idle time between scans, so the rolling map's idle-maintenance
-    thread is off there (it would otherwise work while the single map inserts).
-
-    With ``args.rate_hz`` each map gets a pass of its own at that pace (scan ``i`` at
-    ``i / rate_hz`` s, at once if the last one overran), as it would live: the rolling
-    map's background work then runs in its own idle time, never during the single map's
-    inserts (what is left of it is finished before the single map's pass). The order of
-    the two passes alternates between runs.
+    Flat out, one insert follows the other at once. A stream sent flat out leaves no idle
+    time between scans, so the rolling map's idle-maintenance thread is off there (it would
+    otherwise work while the single map inserts). With ``args.rate_hz`` the first insert of
+    scan ``i`` starts at ``i / rate_hz`` s and the second half a period later (at once if
+    the last one overran), so each starts on a machine left idle, as it would live, and the
+    rolling map's background work runs in its own gap. Which map goes first alternates.
     """
     paced = args.rate_hz > 0
     if not paced:
@@ -115,31 +111,25 @@ def run_side_by_side(
         integrate.append(stats.integrate_s)
         maintenance.append(stats.maintenance_s)
 
-    def pace(start: float, index: int) -> None:
+    def pace(start: float, index: int) -> None:  # sleep until scan ``index``'s time
         time.sleep(max(0.0, start + index / args.rate_hz - time.perf_counter()))
 
     with RollingOccupancyMap(params) as rolling:
-        if paced:
-            for side in ("rolling", "single") if rolling_first else ("single", "rolling"):
-                start = time.perf_counter()
-                for index, (points, origin) in enumerate(scans):
-                    pace(start, index)
-                    if side == "single":
-                        insert_single(points, origin)
-                    else:
-                        insert_rolling(rolling, points, origin)
-                if side == "rolling":  # its background work must not overlap the other pass
-                    rolling.release_memory()
-                    rolling.flush()
-        else:
-            for points, origin in scans:
-                if rolling_first:
-                    insert_rolling(rolling, points, origin)
-                    insert_single(points, origin)
-                else:
-                    insert_single(points, origin)
-                    insert_rolling(rolling, points, origin)
-                rolling_first = not rolling_first
+        start = time.perf_counter()
+        for index, (points, origin) in enumerate(scans):
+            if paced:
+                pace(start, index)
+            if rolling_first:
+                insert_rolling(rolling, points, origin)
+            else:
+                insert_single(points, origin)
+            if paced:  # the second insert of the period starts half a period later
+                pace(start + 0.5 / args.rate_hz, index)
+            if rolling_first:
+                insert_single(points, origin)
+            else:
+                insert_rolling(rolling, points, origin)
+            rolling_first = not rolling_first
         stats = rolling.stats()
     io = stats.io
     saving = {

@@ -63,6 +63,16 @@ def idle_threads() -> set[threading.Thread]:
 
 
 @pytest.fixture
+def default_sigint() -> Iterator[None]:
+    """Python's own SIGINT handler, as a library user has it (a runner may ignore SIGINT)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@pytest.fixture
 def no_thread_left() -> Iterator[None]:
     """The test leaves no idle thread behind (others' maps may still hold theirs)."""
     before = idle_threads()
@@ -306,11 +316,10 @@ def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
     threading.current_thread() is not threading.main_thread(), reason="needs the main thread"
 )
 def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
-    store_root: Path, no_thread_left: None
+    store_root: Path, no_thread_left: None, default_sigint: None
 ) -> None:
     """SIGINT lands while the main thread's insert waits for the idle thread's chunk: the
     insert completes, then KeyboardInterrupt; the map stays sound and saves everything."""
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     rm = GatedMap(params(store_root))
     with rm:
         rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)

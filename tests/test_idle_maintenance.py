@@ -63,21 +63,21 @@ def idle_threads() -> set[threading.Thread]:
 
 
 @pytest.fixture
-def default_sigint() -> Iterator[None]:
-    """Python's own SIGINT handler, as a library user has it (a runner may ignore SIGINT)."""
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-@pytest.fixture
 def no_thread_left() -> Iterator[None]:
     """The test leaves no idle thread behind (others' maps may still hold theirs)."""
     before = idle_threads()
     yield
     assert idle_threads() <= before
+
+
+def assert_on_disk(rm: RollingOccupancyMap, chunks: dict[ChunkKey, Cells]) -> None:
+    """Every non-empty chunk of ``chunks`` is in the map's store with exactly these cells."""
+    store = rm.store
+    assert store is not None
+    saved = stored_cells(store)
+    for key, cells in chunks.items():
+        if cells:
+            assert saved[key] == cells, key
 
 
 def stored_cells(store: ChunkStore) -> dict[ChunkKey, Cells]:
@@ -109,12 +109,7 @@ def test_paced_scans_leave_the_transition_work_to_the_idle_thread(store_root: Pa
         assert waiting[-1] == 0
         assert rm.stats().idle_chunks_evicted == 27  # every one by the idle thread
         assert rm.flush(timeout_s=HANG_S)
-        store = rm.store
-        assert store is not None
-        saved = stored_cells(store)
-        for key, cells in before.items():  # the idle thread's saves reached the disk
-            if cells:
-                assert saved[key] == cells, key
+        assert_on_disk(rm, before)  # the idle thread's saves reached the disk
         assert sum(map(len, before.values())) > 300
 
         back = jump(rm, 0.0)  # the saved chunks are requested again
@@ -225,12 +220,7 @@ def test_close_with_a_backlog_saves_everything_and_joins_the_thread(
     assert thread is not None and thread.name == THREAD_NAME
     rm.close()
     assert not thread.is_alive()
-    store = rm.store
-    assert store is not None
-    saved = stored_cells(store)
-    for key, cells in before.items():
-        if cells:
-            assert saved[key] == cells, key
+    assert_on_disk(rm, before)
     with pytest.raises(RuntimeError, match="closed"):
         jump(rm, 0.0)
     assert rm._idle.thread is thread  # a call on a closed map starts nothing
@@ -304,12 +294,7 @@ def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
     wait_until(lambda: gap_used(rm), "the gap's share taken after the error")
     rm.close()
     assert rm._idle.thread is not None and not rm._idle.thread.is_alive()
-    store = rm.store
-    assert store is not None
-    saved = stored_cells(store)
-    for key, cells in before.items():  # the failed step lost nothing
-        if cells:
-            assert saved[key] == cells, key
+    assert_on_disk(rm, before)  # the failed step lost nothing
 
 
 @pytest.mark.skipif(
@@ -343,12 +328,7 @@ def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
         helper.join(HANG_S)
         assert "drained" in rm.events  # the insert ran to its end before the interrupt
         wait_until(lambda: gap_used(rm), "the gap's share taken after the interrupt")
-    store = rm.store
-    assert store is not None
-    saved = stored_cells(store)
-    for key, cells in before.items():
-        if cells:
-            assert saved[key] == cells, key
+    assert_on_disk(rm, before)
 
 
 def test_close_saves_everything_then_raises_an_error_of_the_thread(
@@ -362,9 +342,4 @@ def test_close_saves_everything_then_raises_an_error_of_the_thread(
     with pytest.raises(StorageError, match="disk is full"):
         rm.close()
     rm.close()  # idempotent, raised once
-    store = rm.store
-    assert store is not None
-    saved = stored_cells(store)
-    for key, cells in before.items():
-        if cells:
-            assert saved[key] == cells, key
+    assert_on_disk(rm, before)

@@ -21,16 +21,6 @@ from tests.conftest import mounted_tmpfs, ring_scan, rolling_params
 Cells = dict[tuple[int, int, int], dict[tuple[int, int, int], int]]
 
 
-@pytest.fixture
-def default_sigint() -> Iterator[None]:
-    """Python's own SIGINT handler, as a library user has it."""
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
 def test_sigint_is_held_back_to_the_end_of_the_section(default_sigint: None) -> None:
     steps = []
     with pytest.raises(KeyboardInterrupt), deferred_sigint():

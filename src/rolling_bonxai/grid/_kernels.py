@@ -461,6 +461,30 @@ def insert_scan(
     return True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _ray_of(
+    endpoints: np.ndarray, i: Int, ox: Int, oy: Int, oz: Int
+) -> tuple[Any, Any, Any, Any, Any, Any, Any]:
+    """Ray ``i`` from the origin: |offset| and step sign per axis, and its number of steps."""
+    dx = np.int64(endpoints[i, 0]) - ox
+    dy = np.int64(endpoints[i, 1]) - oy
+    dz = np.int64(endpoints[i, 2]) - oz
+    sx = np.int64(1) if dx >= 0 else np.int64(-1)
+    sy = np.int64(1) if dy >= 0 else np.int64(-1)
+    sz = np.int64(1) if dz >= 0 else np.int64(-1)
+    dx = abs(dx)
+    dy = abs(dy)
+    dz = abs(dz)
+    return dx, dy, dz, sx, sy, sz, max(dx, max(dy, dz))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_fits(n_steps: Int, meta: np.ndarray, block_coords: np.ndarray, table: np.ndarray) -> Any:
+    """Whether the worst case of a ray (one new block per step) fits the capacity."""
+    worst = meta[META_BLOCKS] + n_steps + 1
+    return worst <= block_coords.shape[0] and 2 * worst <= table.shape[0]
+
+
 @njit(cache=True, nogil=True)
 def _mark_rays_range(
     table: np.ndarray,
@@ -517,20 +541,8 @@ def _mark_rays_range(
     for i in range(start, stop):
         if ray_todo[i] == RAY_SKIP:
             continue
-        dx = np.int64(endpoints[i, 0]) - ox
-        dy = np.int64(endpoints[i, 1]) - oy
-        dz = np.int64(endpoints[i, 2]) - oz
-        sx = np.int64(1) if dx >= 0 else np.int64(-1)
-        sy = np.int64(1) if dy >= 0 else np.int64(-1)
-        sz = np.int64(1) if dz >= 0 else np.int64(-1)
-        dx = abs(dx)
-        dy = abs(dy)
-        dz = abs(dz)
-        n_steps = max(dx, max(dy, dz))
-        if create and (
-            meta[META_BLOCKS] + n_steps + 1 > block_coords.shape[0]
-            or 2 * (meta[META_BLOCKS] + n_steps + 1) > table.shape[0]
-        ):
+        dx, dy, dz, sx, sy, sz, n_steps = _ray_of(endpoints, i, ox, oy, oz)
+        if create and not _ray_fits(n_steps, meta, block_coords, table):
             return i, visited
         x = ox
         y = oy
@@ -678,20 +690,8 @@ def create_ray_blocks(
     for i in range(start, n_end):
         if ray_todo[i] == RAY_SKIP:
             continue
-        dx = np.int64(endpoints[i, 0]) - ox
-        dy = np.int64(endpoints[i, 1]) - oy
-        dz = np.int64(endpoints[i, 2]) - oz
-        sx = np.int64(1) if dx >= 0 else np.int64(-1)
-        sy = np.int64(1) if dy >= 0 else np.int64(-1)
-        sz = np.int64(1) if dz >= 0 else np.int64(-1)
-        dx = abs(dx)
-        dy = abs(dy)
-        dz = abs(dz)
-        n_steps = max(dx, max(dy, dz))
-        if (
-            meta[META_BLOCKS] + n_steps + 1 > block_coords.shape[0]
-            or 2 * (meta[META_BLOCKS] + n_steps + 1) > table.shape[0]
-        ):
+        dx, dy, dz, sx, sy, sz, n_steps = _ray_of(endpoints, i, ox, oy, oz)
+        if not _ray_fits(n_steps, meta, block_coords, table):
             return i
         x = ox
         y = oy

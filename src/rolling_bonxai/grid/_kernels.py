@@ -1503,7 +1503,9 @@ def bonxai_pack(
 ) -> Int:
     """Write the Bonxai body (root count, roots, masks, cells) of in-order cells into ``out``.
 
-    ``out`` is a uint8 buffer of exactly the body size; returns the bytes written.
+    ``out`` is an int32 buffer of exactly the body size (every field of the body starts at
+    a multiple of 4 bytes, so it is written a 32-bit word at a time; ``encode_cells`` turns
+    the words into little-endian bytes); returns the bytes written.
     """
     n = voxels.shape[0]
     pos = 4
@@ -1525,10 +1527,10 @@ def bonxai_pack(
             inner = ((x >> 3) & 3) | (((y >> 3) & 3) << 2) | (((z >> 3) & 3) << 4)
             inner_mask |= np.uint64(1) << np.uint64(inner)
             j += 1
-        _put_i32(out, pos, r0 << 5)
-        _put_i32(out, pos + 4, r1 << 5)
-        _put_i32(out, pos + 8, r2 << 5)
-        _put_u64(out, pos + 12, inner_mask)
+        _put_word(out, pos, r0 << 5)
+        _put_word(out, pos + 4, r1 << 5)
+        _put_word(out, pos + 8, r2 << 5)
+        _put_u64_words(out, pos + 12, inner_mask)
         pos += 20
         roots += 1
         # Leaves of this root, each: 8 mask words then its cells.
@@ -1546,31 +1548,34 @@ def bonxai_pack(
                 leaf_words[leaf >> 6] |= np.uint64(1) << np.uint64(leaf & 63)
                 e += 1
             for w in range(MASK_WORDS):
-                _put_u64(out, pos, leaf_words[w])
+                _put_u64_words(out, pos, leaf_words[w])
                 pos += 8
             for c in range(a, e):
-                _put_i32(out, pos, update_ids[c])
-                _put_i32(out, pos + 4, logodds[c])
+                _put_word(out, pos, update_ids[c])
+                _put_word(out, pos + 4, logodds[c])
                 pos += 8
             a = e
         i = j
-    _put_i32(out, 0, roots)
+    _put_word(out, 0, roots)
     return pos
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _put_i32(out: np.ndarray, pos: Int, value: Int) -> None:
+def _as_int32(value: Int) -> Int:
+    """``value``'s low 32 bits as a signed int32 (two's complement)."""
     v = np.int64(value) & 0xFFFFFFFF
-    out[pos] = v & 0xFF
-    out[pos + 1] = (v >> 8) & 0xFF
-    out[pos + 2] = (v >> 16) & 0xFF
-    out[pos + 3] = (v >> 24) & 0xFF
+    return v - ((v >> 31) << 32)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _put_u64(out: np.ndarray, pos: Int, value: np.uint64) -> None:
-    for b in range(8):
-        out[pos + b] = (value >> np.uint64(8 * b)) & np.uint64(0xFF)
+def _put_word(out: np.ndarray, pos: Int, value: Int) -> None:
+    out[pos >> 2] = _as_int32(value)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_u64_words(out: np.ndarray, pos: Int, value: np.uint64) -> None:
+    out[pos >> 2] = _as_int32(np.int64(value & np.uint64(0xFFFFFFFF)))
+    out[(pos >> 2) + 1] = _as_int32(np.int64(value >> np.uint64(32)))
 
 
 # ``bonxai_unpack`` error codes (status[0]); status = [code, offset, needed, root, slot, key].

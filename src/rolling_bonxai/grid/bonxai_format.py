@@ -186,11 +186,10 @@ def encode_cells(
         roots, leaves, in_order = _kernels.bonxai_layout(vox)
         if not in_order:
             raise ValueError(f"duplicate voxel {_first_duplicate(vox)} in voxels")
-    body = np.zeros(
-        4 + _ROOT_HEAD_BYTES * roots + _LEAF_HEAD_BYTES * leaves + _CELL_BYTES * k, np.uint8
-    )
-    _kernels.bonxai_pack(vox, lo, ids, body)
-    return header + body.tobytes()
+    size = 4 + _ROOT_HEAD_BYTES * roots + _LEAF_HEAD_BYTES * leaves + _CELL_BYTES * k
+    words = np.zeros(size // 4, np.int32)  # every field starts at a multiple of 4 bytes
+    _kernels.bonxai_pack(vox, lo, ids, words)
+    return header + words.astype("<i4", copy=False).tobytes()
 
 
 def _file_order(vox: NDArray[np.int32]) -> NDArray[np.intp]:

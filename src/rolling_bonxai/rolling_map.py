@@ -718,9 +718,11 @@ class RollingOccupancyMap:
     def _eviction_budget_s(self) -> float:
         """Time a scan may spend on evictions and load merges: a share of a typical update's.
 
-        The scan's load merges come out of it first; a scan whose merges used it all takes
-        no eviction (unless the backlog is over its bound), any other at least one chunk.
-        Unlimited in deterministic mode (the count alone decides, on any machine speed).
+        The scan's load merges come out of it first. Without the idle thread, a scan whose
+        merges used it all takes no eviction (unless the backlog is over its bound), any
+        other at least one chunk; with it, the scan takes what the last gap left undone
+        (at least one chunk of it). Unlimited in deterministic mode (the count alone
+        decides, on any machine speed).
         """
         if self._deterministic:
             return math.inf

@@ -32,28 +32,39 @@ def rays(seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(endpoints), origin
 
 
-def active_table(chunk_n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A random pattern of active chunks covering the rays (all active without a filter)."""
+def active_table(
+    chunk_n: int, offset: int, origin: np.ndarray, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random pattern of active chunks covering the rays (all active without a filter).
+
+    The chunks around the origin's are all active, so rays that end near it skip the chunk
+    test (``active_box``) and the others take it.
+    """
     if chunk_n == 0:
         return np.ones((1, 1, 1), np.uint8), np.zeros(3, np.int64)
     span = 220 // chunk_n + 3
     rng = np.random.default_rng(seed)
     active = (rng.random((span, span, span)) < 0.7).astype(np.uint8)
-    return active, np.full(3, -(span // 2), np.int64)
+    lut_lo = np.full(3, -(span // 2), np.int64)
+    c = (origin.astype(np.int64) + offset) // chunk_n - lut_lo
+    active[c[0] - 1 : c[0] + 2, c[1] - 1 : c[1] + 2, c[2] - 1 : c[2] + 2] = 1
+    return active, lut_lo
 
 
 def serial_pass_blocks(
     endpoints: np.ndarray, origin: np.ndarray, chunk_n: int, offset: int, seed: int
 ) -> np.ndarray:
     grid = VoxelGrid(initial_blocks=200_000)
-    active, lut_lo = active_table(chunk_n, seed)
+    active, lut_lo = active_table(chunk_n, offset, origin, seed)
+    no_box = np.array([1, 1, 1, 0, 0, 0], np.int64)  # every ray tests its chunks
     todo = np.ones(endpoints.shape[0], np.uint8)
     table, coords, logodds, mask, touched, touched_scan, meta = grid.kernel_arrays
     endpoint_mask, scan_blocks = grid.scan_scratch
     stopped, _ = _kernels._mark_rays_range(
         table, coords, logodds, mask, meta, True, endpoints, origin, todo, 0,
-        endpoints.shape[0], 1, chunk_n, offset, active, lut_lo, np.zeros_like(active),
-        touched, endpoint_mask, touched_scan, scan_blocks, np.zeros(1, np.int64),
+        endpoints.shape[0], 1, chunk_n, offset, active, lut_lo, no_box,
+        touched, endpoint_mask, touched_scan, scan_blocks, np.zeros(1, np.int64), touched_scan,
+        np.zeros_like(active),
     )  # fmt: skip
     assert stopped == endpoints.shape[0]
     return coords[: grid.block_count].copy()
@@ -68,14 +79,27 @@ def block_walk_blocks(
     seed: int,
 ) -> np.ndarray:
     grid = VoxelGrid()  # small: the walk must stop for capacity and resume
-    active, lut_lo = active_table(chunk_n, seed)
+    active, lut_lo = active_table(chunk_n, offset, origin, seed)
+    o = origin.astype(np.int64)
+    box = np.array(_kernels.active_box(o[0], o[1], o[2], chunk_n, offset, active, lut_lo))
+    if chunk_n:
+        assert box[3] - box[0] >= 3 * chunk_n  # some rays skip the chunk test
     todo = np.ones(endpoints.shape[0], np.uint8)
     todo[::7] = _kernels.RAY_SKIP  # skipped rays create nothing
     start, stops = 0, 0
     while True:
         start = int(
             kernel(
-                *grid.kernel_arrays, endpoints, origin, todo, start, chunk_n, offset, active, lut_lo
+                *grid.kernel_arrays,
+                endpoints,
+                origin,
+                todo,
+                start,
+                chunk_n,
+                offset,
+                active,
+                lut_lo,
+                box,
             )
         )
         if start >= endpoints.shape[0]:

@@ -269,6 +269,59 @@ def _enter_chunk(
     return lo0, lo1, lo2, is_active, d0, d1, d2
 
 
+@njit(cache=True, nogil=True)
+def active_box(
+    x: Int, y: Int, z: Int, chunk_n: Int, chunk_offset: Int, active: np.ndarray, lut_lo: np.ndarray
+) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """A box of active chunks around the chunk of voxel (x, y, z), in voxels.
+
+    Grown from that chunk one face at a time while the next slab of chunks is all active,
+    so it is maximal (no face can grow) but not necessarily the largest such box. A ray
+    from (x, y, z) whose endpoint lies in it stays in active space: every voxel of the
+    integer walk lies in the bounding box of its two ends.
+
+    Returns:
+        (lo0, lo1, lo2, hi0, hi1, hi2): voxels ``lo <= v < hi``; empty when the chunk of
+        (x, y, z) is inactive or there is no filter (``chunk_n`` 0).
+    """
+    if chunk_n <= 0:
+        return 1, 1, 1, 0, 0, 0
+    c0 = (x + chunk_offset) // chunk_n
+    c1 = (y + chunk_offset) // chunk_n
+    c2 = (z + chunk_offset) // chunk_n
+    is_active, i0, i1, i2 = _chunk_active(c0, c1, c2, active, lut_lo)
+    if not is_active:
+        return 1, 1, 1, 0, 0, 0
+    lo = np.array([i0, i1, i2], dtype=np.int64)
+    hi = lo.copy()  # inclusive
+    grown = True
+    while grown:
+        grown = False
+        for face in range(6):
+            axis = face >> 1
+            new = hi[axis] + 1 if face & 1 else lo[axis] - 1
+            if new < 0 or new >= active.shape[axis]:
+                continue
+            a = lo.copy()
+            b = hi.copy()
+            a[axis] = new
+            b[axis] = new
+            if np.all(active[a[0] : b[0] + 1, a[1] : b[1] + 1, a[2] : b[2] + 1]):
+                if face & 1:
+                    hi[axis] = new
+                else:
+                    lo[axis] = new
+                grown = True
+    return (
+        (lo[0] + lut_lo[0]) * chunk_n - chunk_offset,
+        (lo[1] + lut_lo[1]) * chunk_n - chunk_offset,
+        (lo[2] + lut_lo[2]) * chunk_n - chunk_offset,
+        (hi[0] + lut_lo[0] + 1) * chunk_n - chunk_offset,
+        (hi[1] + lut_lo[1] + 1) * chunk_n - chunk_offset,
+        (hi[2] + lut_lo[2] + 1) * chunk_n - chunk_offset,
+    )
+
+
 _DEBRUIJN64 = np.array(
     [
         0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4,
@@ -329,6 +382,7 @@ def insert_scan(
     chunk_offset: Int,
     active: np.ndarray,
     lut_lo: np.ndarray,
+    box: np.ndarray,
     dirty: np.ndarray,
     progress: np.ndarray,
     counters: np.ndarray,
@@ -353,9 +407,13 @@ def insert_scan(
         chunk_n: voxels per chunk edge, or 0 to disable the chunk filter.
         chunk_offset: floor(chunk_n / 2); chunk c owns voxels [c*n - offset, (c+1)*n - offset).
         active: (X, Y, Z) uint8 lookup table of active chunks starting at chunk ``lut_lo``.
-        dirty: same shape as ``active``; set to 1 for every chunk an update touched.
-        progress: (3,) int64 [phase, index, len(scan_blocks)]; in: where to resume, out:
-            where it stopped.
+        box: (6,) int64 voxel box (lo, hi excluded) from ``active_box`` around the sensor:
+            rays that end in it never leave active space and skip the filter.
+        dirty: same shape as ``active``; set to 1 for every chunk whose endpoint cells
+            changed (``mark_ray_chunks`` adds the chunks the rays passed).
+        progress: (4,) int64 [phase, index, len(scan_blocks), blocks holding endpoints (the
+            first of ``scan_blocks``, set after phase 0)]; in: where to resume, out: where
+            it stopped.
         counters: (N_COUNTERS,) int64 accumulated statistics.
         endpoints_only: stop after phase 0 (the rays may then be marked by
             ``mark_rays_two_way`` before phase 1 handles whatever is left).
@@ -431,6 +489,7 @@ def insert_scan(
                     dirty[d0, d1, d2] = 1
         progress[0] = 1
         progress[1] = 0
+        progress[3] = progress[2]
         clo0 = clo1 = clo2 = np.int64(1)
         chi0 = chi1 = chi2 = np.int64(0)
         if endpoints_only:
@@ -442,8 +501,8 @@ def insert_scan(
         stopped_at, visited = _mark_rays_range(
             table, block_coords, logodds, mask, meta, True,
             endpoints, origin, ray_todo, progress[1], n_end, scan_id,
-            chunk_n, chunk_offset, active, lut_lo, dirty,
-            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+            chunk_n, chunk_offset, active, lut_lo, box,
+            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:], touched_scan, dirty,
         )  # fmt: skip
         ray_voxels += visited
         if stopped_at < n_end:
@@ -485,6 +544,14 @@ def _ray_fits(n_steps: Int, meta: np.ndarray, block_coords: np.ndarray, table: n
     return worst <= block_coords.shape[0] and 2 * worst <= table.shape[0]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _ray_filtered(
+    use_filter: bool | np.bool_, endpoints: np.ndarray, i: Int, box: np.ndarray
+) -> Any:
+    """Whether ray ``i`` must test chunks: a filter is on and it ends outside ``box``."""
+    return use_filter and not _in_box(endpoints[i, 0], endpoints[i, 1], endpoints[i, 2], box)
+
+
 @njit(cache=True, nogil=True)
 def _mark_rays_range(
     table: np.ndarray,
@@ -503,12 +570,14 @@ def _mark_rays_range(
     chunk_offset: Int,
     active: np.ndarray,
     lut_lo: np.ndarray,
-    dirty: np.ndarray,
+    box: np.ndarray,
     target: np.ndarray,
     endpoint_target: np.ndarray,
     target_scan: np.ndarray,
     target_blocks: np.ndarray,
     target_count: np.ndarray,
+    endpoint_scan: np.ndarray,
+    dirty: np.ndarray,
 ) -> tuple[Int, Int]:
     """Mark the cells that rays ``start .. stop-1`` pass in ``target`` (phase 1 of a scan).
 
@@ -521,6 +590,12 @@ def _mark_rays_range(
     ``target_scan`` set to ``scan_id``, and are appended to ``target_blocks``
     (``target_count[0]`` of them).
 
+    With chunks on block edges, a block first marked here that holds no endpoint
+    (``endpoint_scan[b]`` is not ``scan_id``: ``touched_scan``, which the other thread may
+    be setting meanwhile; either value it reads gives the same result, as that thread
+    marks the chunk itself) gets its chunk set in ``dirty``; ``mark_ray_chunks`` does the
+    rest.
+
     Returns:
         (index of the ray it stopped at, ``stop`` when all are done; voxels visited by the
         completed rays).
@@ -532,16 +607,20 @@ def _mark_rays_range(
     clo0 = clo1 = clo2 = np.int64(1)
     chi0 = chi1 = chi2 = np.int64(0)
     c_active = False
-    d0 = d1 = d2 = 0
     visited = np.int64(0)
-    # Chunks whose edges fall on block edges (a multiple of 8 voxels, the usual case) are
-    # tested once per block the ray enters instead of at every voxel.
-    per_block_filter = use_filter and chunk_n % 8 == 0 and chunk_offset % 8 == 0
-    per_voxel_filter = use_filter and not per_block_filter
+    # Rays that end in the active box around the sensor never leave active space and are
+    # walked unfiltered. Other rays test their chunk: once per block they enter when chunk
+    # edges fall on block edges (a multiple of 8 voxels, the usual case), else per voxel.
+    aligned = chunk_n % 8 == 0 and chunk_offset % 8 == 0
+    mark_at_touch = use_filter and aligned
+    d0 = d1 = d2 = 0
     for i in range(start, stop):
         if ray_todo[i] == RAY_SKIP:
             continue
         dx, dy, dz, sx, sy, sz, n_steps = _ray_of(endpoints, i, ox, oy, oz)
+        filtered = _ray_filtered(use_filter, endpoints, i, box)
+        per_block_filter = filtered and aligned
+        per_voxel_filter = filtered and not aligned
         if create and not _ray_fits(n_steps, meta, block_coords, table):
             return i, visited
         x = ox
@@ -563,7 +642,7 @@ def _mark_rays_range(
                 )
             if per_voxel_filter:
                 if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
-                    clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                    clo0, clo1, clo2, c_active, _, _, _ = _enter_chunk(
                         x, y, z, chunk_n, chunk_offset, active, lut_lo
                     )
                     chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
@@ -596,6 +675,13 @@ def _mark_rays_range(
                         complete = False
                         break
                 if target_scan[b] != scan_id:
+                    if mark_at_touch and endpoint_scan[b] != scan_id:
+                        if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
+                            clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
+                                x, y, z, chunk_n, chunk_offset, active, lut_lo
+                            )
+                            chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
+                        dirty[d0, d1, d2] = 1
                     for w in range(MASK_WORDS):
                         target[b, w] = 0
                         endpoint_target[b, w] = 0
@@ -606,13 +692,7 @@ def _mark_rays_range(
                 continue
             ray_visited += 1
             ci = _cell_index(x, y, z)
-            word = ci >> 6
-            bit = np.uint64(1) << np.uint64(ci & 63)
-            tw = target[b, word]
-            if not (tw & bit):
-                target[b, word] = tw | bit
-                if use_filter:
-                    dirty[d0, d1, d2] = 1
+            target[b, ci >> 6] |= np.uint64(1) << np.uint64(ci & 63)
         if complete:
             ray_todo[i] = RAY_SKIP
             visited += ray_visited
@@ -665,6 +745,7 @@ def create_ray_blocks(
     chunk_offset: Int,
     active: np.ndarray,
     lut_lo: np.ndarray,
+    box: np.ndarray,
 ) -> Int:
     """Create the missing blocks of the ``RAY_CAST`` rays from ``start`` on, in ray order.
 
@@ -678,8 +759,7 @@ def create_ray_blocks(
         call again from there), else ``endpoints.shape[0]``.
     """
     use_filter = chunk_n > 0
-    per_voxel_filter = use_filter and not (chunk_n % 8 == 0 and chunk_offset % 8 == 0)
-    edge_n = chunk_n if per_voxel_filter else 0
+    aligned = chunk_n % 8 == 0 and chunk_offset % 8 == 0
     ox = np.int64(origin[0])
     oy = np.int64(origin[1])
     oz = np.int64(origin[2])
@@ -693,6 +773,8 @@ def create_ray_blocks(
         dx, dy, dz, sx, sy, sz, n_steps = _ray_of(endpoints, i, ox, oy, oz)
         if not _ray_fits(n_steps, meta, block_coords, table):
             return i
+        filtered = _ray_filtered(use_filter, endpoints, i, box)
+        edge_n = chunk_n if filtered and not aligned else 0
         x = ox
         y = oy
         z = oz
@@ -702,14 +784,14 @@ def create_ray_blocks(
         step: Int = 0
         while step < n_steps:
             # Voxels step .. min(tx, ty, tz) - 1 share one block and one chunk.
-            if use_filter and (
+            if filtered and (
                 x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2
             ):
                 clo0, clo1, clo2, c_active, _, _, _ = _enter_chunk(
                     x, y, z, chunk_n, chunk_offset, active, lut_lo
                 )
                 chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
-            if c_active:
+            if c_active or not filtered:
                 _get_or_create_block(
                     table, block_coords, logodds, mask, touched, touched_scan, meta,
                     x >> 3, y >> 3, z >> 3,
@@ -745,6 +827,7 @@ def mark_rays_two_way(
     chunk_offset: Int,
     active: np.ndarray,
     lut_lo: np.ndarray,
+    box: np.ndarray,
     dirty: np.ndarray,
     dirty_shadow: np.ndarray,
     touched: np.ndarray,
@@ -761,8 +844,8 @@ def mark_rays_two_way(
     """Mark rays on two threads: ``0 .. split-1`` into ``touched``, the rest into ``shadow``.
 
     Neither half creates blocks (rays that need one stay for the serial pass) and each half
-    writes only its own arrays, so the outcome does not depend on timing;
-    ``apply_ray_misses`` reads both.
+    writes only its own arrays (``dirty`` and ``dirty_shadow`` too), so the outcome does
+    not depend on timing; ``apply_ray_misses`` reads both.
     """
     n_end = endpoints.shape[0]
     for half in prange(2):
@@ -770,15 +853,16 @@ def mark_rays_two_way(
             visited[0] = _mark_rays_range(
                 table, block_coords, logodds, mask, meta, False,
                 endpoints, origin, ray_todo, 0, split, scan_id,
-                chunk_n, chunk_offset, active, lut_lo, dirty,
-                touched, endpoint_mask, touched_scan, scan_blocks, scan_count,
+                chunk_n, chunk_offset, active, lut_lo, box,
+                touched, endpoint_mask, touched_scan, scan_blocks, scan_count, touched_scan, dirty,
             )[1]  # fmt: skip
         else:
             visited[1] = _mark_rays_range(
                 table, block_coords, logodds, mask, meta, False,
                 endpoints, origin, ray_todo, split, n_end, scan_id,
-                chunk_n, chunk_offset, active, lut_lo, dirty_shadow,
-                shadow, shadow, shadow_scan, shadow_blocks, shadow_count,
+                chunk_n, chunk_offset, active, lut_lo, box,
+                shadow, shadow, shadow_scan, shadow_blocks, shadow_count, touched_scan,
+                dirty_shadow,
             )[1]  # fmt: skip
 
 
@@ -814,6 +898,49 @@ def _apply_word_misses(
     return created, changed
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _ray_marked_block(
+    j: Int,
+    scan_blocks: np.ndarray,
+    n_scan_blocks: Int,
+    shadow_blocks: np.ndarray,
+    touched_scan: np.ndarray,
+    shadow_scan: np.ndarray,
+    scan_id: Int,
+) -> tuple[Any, bool, bool]:
+    """Block ``j`` of the scan's two block lists: (row, in the first list, marked by the second).
+
+    The row is -1 for a block of the second list that is in the first too (it is handled
+    there).
+    """
+    if j < n_scan_blocks:
+        b = np.int64(scan_blocks[j])
+        return b, True, shadow_scan[b] == scan_id
+    b = np.int64(shadow_blocks[j - n_scan_blocks])
+    if touched_scan[b] == scan_id:
+        return np.int64(-1), False, False
+    return b, False, True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_marks(
+    b: Int,
+    w: Int,
+    first: bool,
+    second: bool,
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    shadow: np.ndarray,
+) -> np.uint64:
+    """Word ``w`` of block ``b``'s cells marked by rays and not endpoints of the scan."""
+    bits = touched[b, w] if first else np.uint64(0)
+    if second:
+        bits |= shadow[b, w]
+    if first:  # a block only the second thread marked holds no endpoint of this scan
+        bits &= ~endpoint_mask[b, w]
+    return bits
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def apply_ray_misses(
     scan_blocks: np.ndarray,
@@ -846,29 +973,141 @@ def apply_ray_misses(
     created = 0
     changed = 0
     for j in prange(n_scan_blocks + n_shadow_blocks):
-        if j < n_scan_blocks:
-            b = np.int64(scan_blocks[j])
-            marked_by_second = shadow_scan[b] == scan_id
-            for w in range(MASK_WORDS):
-                bits = touched[b, w]
-                if marked_by_second:
-                    bits |= shadow[b, w]
-                bits &= ~endpoint_mask[b, w]
-                if bits:
-                    c, x = _apply_word_misses(b, w, bits, mask, logodds, miss_logodds, clamp_min)
-                    created += c
-                    changed += x
-        else:
-            b = np.int64(shadow_blocks[j - n_scan_blocks])
-            if touched_scan[b] == scan_id:
-                continue  # in the first list too
-            for w in range(MASK_WORDS):
-                bits = shadow[b, w]
-                if bits:
-                    c, x = _apply_word_misses(b, w, bits, mask, logodds, miss_logodds, clamp_min)
-                    created += c
-                    changed += x
+        b, first, second = _ray_marked_block(
+            j, scan_blocks, n_scan_blocks, shadow_blocks, touched_scan, shadow_scan, scan_id
+        )
+        if b < 0:
+            continue
+        for w in range(MASK_WORDS):
+            bits = _ray_marks(b, w, first, second, touched, endpoint_mask, shadow)
+            if bits:
+                c, x = _apply_word_misses(b, w, bits, mask, logodds, miss_logodds, clamp_min)
+                created += c
+                changed += x
     return created, changed
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment_end(p: Int, block_end: Int, chunk_n: Int, chunk_offset: Int) -> Int:
+    """End (excluded) of the run of voxels from ``p`` that share its chunk and block."""
+    return min(block_end, ((p + chunk_offset) // chunk_n + 1) * chunk_n - chunk_offset)
+
+
+@njit(cache=True, nogil=True)
+def mark_ray_chunks(
+    scan_blocks: np.ndarray,
+    n_scan_blocks: Int,
+    shadow_blocks: np.ndarray,
+    n_shadow_blocks: Int,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    endpoint_mask: np.ndarray,
+    shadow: np.ndarray,
+    shadow_scan: np.ndarray,
+    scan_id: Int,
+    n_endpoint_blocks: Int,
+    block_coords: np.ndarray,
+    chunk_n: Int,
+    chunk_offset: Int,
+    lut_lo: np.ndarray,
+    dirty: np.ndarray,
+) -> None:
+    """Set ``dirty`` for every chunk holding a ray-marked, non-endpoint cell of the scan.
+
+    The cells are those ``apply_ray_misses`` updates; rays mark active chunks only, so each
+    lies in ``dirty``'s table. With chunks on block edges the marking pass set the chunks
+    of the blocks without endpoints already, so only the ``n_endpoint_blocks`` blocks that
+    hold endpoints (the first of ``scan_blocks``) are left. The blocks come in ray order,
+    so most lie in the chunk of the block before: a block inside a chunk already dirty is
+    not read at all. A block that chunk edges cut (chunks that are not a multiple of 8
+    voxels) is split into its per-chunk parts, each tested against its bit pattern.
+    """
+    n_blocks = n_scan_blocks + n_shadow_blocks
+    if chunk_n % 8 == 0 and chunk_offset % 8 == 0:
+        n_blocks = n_endpoint_blocks
+    clo0 = clo1 = clo2 = np.int64(1)  # the chunk of the last block that lay inside one
+    chi0 = chi1 = chi2 = np.int64(0)
+    d0 = d1 = d2 = 0
+    for j in range(n_blocks):
+        b = np.int64(scan_blocks[j] if j < n_scan_blocks else shadow_blocks[j - n_scan_blocks])
+        x0 = np.int64(block_coords[b, 0]) << 3
+        y0 = np.int64(block_coords[b, 1]) << 3
+        z0 = np.int64(block_coords[b, 2]) << 3
+        if not (clo0 <= x0 and x0 + 8 <= chi0 and clo1 <= y0 and y0 + 8 <= chi1
+                and clo2 <= z0 and z0 + 8 <= chi2):  # fmt: skip
+            clo0, clo1, clo2, _, d0, d1, d2 = _enter_chunk(
+                x0, y0, z0, chunk_n, chunk_offset, dirty, lut_lo
+            )
+            chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
+            cut = x0 + 8 > chi0 or y0 + 8 > chi1 or z0 + 8 > chi2  # by chunk edges
+            if cut:
+                clo0 = clo1 = clo2 = np.int64(1)
+                chi0 = chi1 = chi2 = np.int64(0)
+        else:
+            cut = False
+        if not cut and dirty[d0, d1, d2]:
+            continue  # read no further: the common case
+        b, first, second = _ray_marked_block(
+            j, scan_blocks, n_scan_blocks, shadow_blocks, touched_scan, shadow_scan, scan_id
+        )
+        if b < 0:
+            continue
+        if cut:
+            _mark_cut_block(
+                b, first, second, touched, endpoint_mask, shadow, x0, y0, z0,
+                chunk_n, chunk_offset, lut_lo, dirty,
+            )  # fmt: skip
+            continue
+        for w in range(MASK_WORDS):
+            if _ray_marks(b, w, first, second, touched, endpoint_mask, shadow):
+                dirty[d0, d1, d2] = 1
+                break
+
+
+@njit(cache=True, nogil=True)
+def _mark_cut_block(
+    b: Int,
+    first: bool,
+    second: bool,
+    touched: np.ndarray,
+    endpoint_mask: np.ndarray,
+    shadow: np.ndarray,
+    x0: Int,
+    y0: Int,
+    z0: Int,
+    chunk_n: Int,
+    chunk_offset: Int,
+    lut_lo: np.ndarray,
+    dirty: np.ndarray,
+) -> None:
+    """``mark_ray_chunks`` for block ``b`` (lowest voxel x0, y0, z0) that chunk edges cut."""
+    full = np.zeros(MASK_WORDS, dtype=np.uint64)
+    for w in range(MASK_WORDS):
+        full[w] = _ray_marks(b, w, first, second, touched, endpoint_mask, shadow)
+    xa = x0
+    while xa < x0 + 8:
+        xb = _segment_end(xa, x0 + 8, chunk_n, chunk_offset)
+        row = np.uint64(((1 << (xb - x0)) - 1) ^ ((1 << (xa - x0)) - 1))
+        ya = y0
+        while ya < y0 + 8:
+            yb = _segment_end(ya, y0 + 8, chunk_n, chunk_offset)
+            plane = np.uint64(0)
+            for y in range(ya - y0, yb - y0):
+                plane |= row << np.uint64(8 * y)
+            za = z0
+            while za < z0 + 8:
+                zb = _segment_end(za, z0 + 8, chunk_n, chunk_offset)
+                for w in range(za - z0, zb - z0):  # word w holds the cells with z = w
+                    if full[w] & plane:
+                        dirty[
+                            (xa + chunk_offset) // chunk_n - lut_lo[0],
+                            (ya + chunk_offset) // chunk_n - lut_lo[1],
+                            (za + chunk_offset) // chunk_n - lut_lo[2],
+                        ] = 1
+                        break
+                za = zb
+            ya = yb
+        xa = xb
 
 
 @njit(cache=True, nogil=True)
@@ -898,7 +1137,7 @@ def lookup_cells(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _in_box(x: Int, y: Int, z: Int, box: tuple[Int, Int, Int, Int, Int, Int]) -> bool:
+def _in_box(x: Int, y: Int, z: Int, box: tuple[Int, Int, Int, Int, Int, Int] | np.ndarray) -> bool:
     """Whether (x, y, z) lies in the half-open box (lo0, lo1, lo2, hi0, hi1, hi2)."""
     return not (x < box[0] or y < box[1] or z < box[2] or x >= box[3] or y >= box[4] or z >= box[5])
 

@@ -171,7 +171,7 @@ def apply_scan(
     """
     n_end = scan.endpoints.shape[0]
     ray_todo = np.zeros(n_end, dtype=np.uint8)
-    progress = np.zeros(3, dtype=np.int64)
+    progress = np.zeros(4, dtype=np.int64)
     counters = np.zeros(k.N_COUNTERS, dtype=np.int64)
     if chunk_filter is None:
         n, offset = 0, 0
@@ -181,6 +181,7 @@ def apply_scan(
     else:
         n, offset = chunk_filter.voxels_per_chunk, chunk_filter.offset
         lut_lo, active, dirty = chunk_filter.lut_lo, chunk_filter.active, chunk_filter.dirty
+    box = _unfiltered_box(scan.origin, n, offset, active, lut_lo)
     endpoints = np.ascontiguousarray(scan.endpoints, dtype=np.int32)
 
     def run_serial(endpoints_only: bool) -> None:
@@ -200,6 +201,7 @@ def apply_scan(
             offset,
             active,
             lut_lo,
+            box,
             dirty,
             progress,
             counters,
@@ -214,22 +216,26 @@ def apply_scan(
 
         def mark_in_parallel() -> int:
             return _mark_rays_in_parallel(
-                grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo,
+                grid, endpoints, scan.origin, ray_todo, scan_id, n, offset, active, lut_lo, box,
                 dirty, progress, shadow_count,
             )  # fmt: skip
 
         counters[k.COUNT_RAY_VOXELS] += mark_in_parallel()
         if np.any(ray_todo):  # rays that reached a missing block: create it, mark again
-            _create_missing_blocks(grid, scan, endpoints, ray_todo, n, offset, active, lut_lo)
+            _create_missing_blocks(grid, scan, endpoints, ray_todo, n, offset, active, lut_lo, box)
             counters[k.COUNT_RAY_VOXELS] += mark_in_parallel()
         run_serial(endpoints_only=False)  # whatever is left (nothing, unless capacity ran out)
     a = grid.arrays
+    marked = (
+        a.scan_blocks, int(progress[2]), a.shadow_blocks, int(shadow_count[0]),
+        a.touched, a.touched_scan, a.endpoint_mask, a.shadow, a.shadow_scan, scan_id,
+    )  # fmt: skip
+    if chunk_filter is not None:
+        k.mark_ray_chunks(*marked, int(progress[3]), a.block_coords, n, offset, lut_lo, dirty)
     with parallel_launch():
         created, changed = k.apply_ray_misses(
-            a.scan_blocks, int(progress[2]), a.shadow_blocks, int(shadow_count[0]),
-            a.touched, a.touched_scan, a.endpoint_mask, a.shadow, a.shadow_scan, scan_id,
-            a.mask, a.logodds, options.miss_logodds, options.clamp_min_logodds,
-        )  # fmt: skip
+            *marked, a.mask, a.logodds, options.miss_logodds, options.clamp_min_logodds
+        )
     grid.add_cells(int(created))
     counters[k.COUNT_CHANGED] += changed
     return ScanResult(
@@ -249,6 +255,7 @@ def _mark_rays_in_parallel(
     offset: int,
     active: NDArray[np.uint8],
     lut_lo: NDArray[np.int64],
+    box: NDArray[np.int64],
     dirty: NDArray[np.uint8],
     progress: NDArray[np.int64],
     shadow_count: NDArray[np.int64],
@@ -272,7 +279,7 @@ def _mark_rays_in_parallel(
         k.mark_rays_two_way(
             table, block_coords, logodds, mask, meta,
             endpoints, origin, ray_todo, split, scan_id, n, offset,
-            active, lut_lo, dirty, dirty_shadow,
+            active, lut_lo, box, dirty, dirty_shadow,
             touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
             shadow, shadow_scan, shadow_blocks, shadow_count, visited,
         )  # fmt: skip
@@ -289,6 +296,7 @@ def _create_missing_blocks(
     offset: int,
     active: NDArray[np.uint8],
     lut_lo: NDArray[np.int64],
+    box: NDArray[np.int64],
 ) -> None:
     """Create the blocks the rays still to mark need, in the serial pass's order.
 
@@ -305,12 +313,33 @@ def _create_missing_blocks(
             arrays = grid.kernel_arrays
             start = int(
                 k.create_ray_blocks(
-                    *arrays, endpoints, scan.origin, ray_todo, start, n, offset, active, lut_lo
+                    *arrays,
+                    endpoints,
+                    scan.origin,
+                    ray_todo,
+                    start,
+                    n,
+                    offset,
+                    active,
+                    lut_lo,
+                    box,
                 )
             )
             if start >= endpoints.shape[0]:
                 return
             grid.grow(_blocks_wanted(scan, start))
+
+
+def _unfiltered_box(
+    origin: NDArray[np.int32],
+    n: int,
+    offset: int,
+    active: NDArray[np.uint8],
+    lut_lo: NDArray[np.int64],
+) -> NDArray[np.int64]:
+    """(6,) voxel box around the sensor voxel in which rays need no chunk test."""
+    o = origin.astype(np.int64)
+    return np.array(k.active_box(o[0], o[1], o[2], n, offset, active, lut_lo), dtype=np.int64)
 
 
 def _blocks_wanted(scan: ScanEndpoints, index: int) -> int:

@@ -305,13 +305,19 @@ class RollingOccupancyMap:
         self._pinned: set[ChunkKey] = set()  # made resident on request, beyond the policy
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
+        # Chunks in memory (active or evicting) known to hold no cell: created empty and not
+        # written to since. Taking one out of the grid needs no work.
+        self._cell_free: set[ChunkKey] = set()
         self._ready: list[LoadResult] = []  # finished loads not merged yet
         self._retry_at: dict[ChunkKey, float] = {}  # failed reads: monotonic time to ask again
         self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
         self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
-        # The active-chunk lookup table of the last update and the keys it was built from.
-        self._lut: tuple[frozenset[ChunkKey], NDArray[np.int64], NDArray[np.uint8]] | None = None
+        # The active-chunk lookup table of the last update, and the count of changes to the
+        # active keys it was built at (``_active_keys_changes``, raised wherever one comes
+        # or goes; a dirty flag that flips is no change).
+        self._lut: tuple[int, NDArray[np.int64], NDArray[np.uint8]] | None = None
+        self._active_keys_changes = 0
         self._counters = _Counters()
         self._closed = False
         self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
@@ -528,6 +534,7 @@ class RollingOccupancyMap:
         assert result is not None
         for key in chunk_filter.dirty_chunks():
             self._active[key] = True
+            self._cell_free.discard(key)
         nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
@@ -601,17 +608,24 @@ class RollingOccupancyMap:
             return "present"
         if key in self._evicting:  # left and came back before its cells were taken out
             self._active[key] = self._evicting.pop(key)
+            self._active_keys_changes += 1
             return "present"
         if self._io is not None and self._io.on_disk(key):
             if self._is_stale_on_disk(key, ctx):
                 self._io.set_aside(key, "stale")
-                self._active[key] = False  # a fresh chunk replaces the stale file
+                self._create_empty(key)  # a fresh chunk replaces the stale file
                 return "created"
             self._io.request_load(key, priority)
             self._pending.add(key)
             return "requested"
-        self._active[key] = False
+        self._create_empty(key)
         return "created"
+
+    def _create_empty(self, key: ChunkKey) -> None:
+        """Make ``key`` active as a new, empty chunk (none of its cells is in the grid)."""
+        self._active[key] = False
+        self._active_keys_changes += 1
+        self._cell_free.add(key)
 
     def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
         """The temporal policy's "too old", judged on the file on disk.
@@ -627,6 +641,7 @@ class RollingOccupancyMap:
         """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
         for key in keys:
             self._evicting[key] = self._active.pop(key)
+            self._active_keys_changes += 1
         return len(keys)
 
     def _drain_evictions(self, count: int, budget_s: float = math.inf) -> None:
@@ -657,6 +672,10 @@ class RollingOccupancyMap:
     def _evict_oldest(self) -> None:
         """Take the oldest deactivated chunk out of the grid (one step of the drain)."""
         key, dirty = next(iter(self._evicting.items()))
+        if key in self._cell_free:  # nothing to save or remove
+            self._cell_free.discard(key)
+            del self._evicting[key]
+            return
         lo, hi = self._coords.chunk_voxel_bounds(key)
         if dirty and self._io is not None:
             blocks = self._map.grid.copy_box(lo, hi)  # cells are worked out by the saver
@@ -806,6 +825,7 @@ class RollingOccupancyMap:
         if result.source != "disk" or self._store is None or not self._store.adopt(result.key):
             return  # saved since the read (or served from our own snapshot): keep ours
         if len(result.cells):
+            self._cell_free.discard(result.key)
             self._map.set_blocks(result.cells.blocks())
         self._counters.folded_chunks += 1
 
@@ -833,7 +853,7 @@ class RollingOccupancyMap:
                     result.error,
                     result.quarantined_to,
                 )
-                self._active[key] = False
+                self._create_empty(key)
                 return 1
             # A transient read error: do not activate (an empty chunk would later be saved
             # over the good file); ask again after a pause while it is still wanted.
@@ -849,12 +869,13 @@ class RollingOccupancyMap:
             self._map.set_blocks(cells.blocks())
         # A chunk served from a pending or failed save may not be on disk yet.
         self._active[key] = result.source == "memory"
+        self._active_keys_changes += 1
         self._counters.chunks_loaded += 1
         return 1
 
     def _chunk_filter(self) -> ChunkFilter:
         """The active chunks as the update kernel's lookup table (rebuilt when they change)."""
-        if self._lut is None or self._active.keys() != self._lut[0]:
+        if self._lut is None or self._lut[0] != self._active_keys_changes:
             keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64)
             keys = keys.reshape(-1, 3)
             lut_lo = keys.min(axis=0)
@@ -862,7 +883,7 @@ class RollingOccupancyMap:
             if self._active:
                 index = keys - lut_lo
                 active[index[:, 0], index[:, 1], index[:, 2]] = 1
-            self._lut = (frozenset(self._active), lut_lo, active)
+            self._lut = (self._active_keys_changes, lut_lo, active)
         _, lut_lo, active = self._lut
         return ChunkFilter(
             voxels_per_chunk=self._coords.voxels_per_chunk,

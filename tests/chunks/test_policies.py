@@ -23,6 +23,7 @@ from rolling_bonxai.chunks import (
     neighbours_within,
     wanted_chunks,
 )
+from rolling_bonxai.chunks.policies import judge_each_chunk
 from rolling_bonxai.errors import ConfigError
 
 NOW_NS = 1_700_000_000_000_000_000  # a wall-clock instant, ns since the epoch
@@ -315,6 +316,19 @@ def test_wanted_chunks_current_chunk_first_even_if_not_loadable() -> None:
     got = wanted_chunks(policy, ctx_at((0, 0, 3)), search_radius=3)
     assert got[0] == ((0, 0, 3), 0.0)
     assert {k for k, _ in got[1:]} == {(x, y, 0) for x in (-1, 0, 1) for y in (-1, 0, 1)}
+
+
+@pytest.mark.parametrize(("radius", "search_radius"), [(0, 0), (1, 1), (2, 4), (4, 4)])
+def test_wanted_chunks_neighbourhood_window_is_the_per_chunk_answer_anywhere(
+    radius: int, search_radius: int
+) -> None:
+    """The neighbourhood window, worked out once and moved, is what asking every chunk gives."""
+    policy = NeighborhoodPolicy(radius=radius)
+    for centre in [(0, 0, 0), (5, -3, 2), (-1000, 7, -99999), (2**20, 2**20, -(2**20))]:
+        ctx = ctx_at(centre)
+        assert wanted_chunks(policy, ctx, search_radius) == judge_each_chunk(
+            policy, ctx, search_radius
+        )
 
 
 def test_wanted_chunks_rejects_negative_radius() -> None:

@@ -16,6 +16,7 @@ classes and :func:`make_policy` builds one from the ``rolling.loading_policy`` p
 
 from __future__ import annotations
 
+import functools
 import inspect
 import logging
 import math
@@ -441,6 +442,29 @@ def wanted_chunks(
     Raises:
         ValueError: if ``search_radius`` is not an int ≥ 0.
     """
+    if type(policy) is NeighborhoodPolicy:  # judges offsets only: the same window anywhere
+        cx, cy, cz = ctx.current_chunk
+        window = _neighbourhood_window(policy, search_radius)
+        return [((cx + dx, cy + dy, cz + dz), p) for (dx, dy, dz), p in window]
+    return judge_each_chunk(policy, ctx, search_radius)
+
+
+@functools.lru_cache(maxsize=4)
+def _neighbourhood_window(
+    policy: NeighborhoodPolicy, search_radius: int
+) -> tuple[tuple[ChunkKey, float], ...]:
+    """``wanted_chunks`` around chunk (0, 0, 0): offsets and priorities.
+
+    Any translation keeps their order, the key tie-break included.
+    """
+    ctx = PolicyContext(robot_position=(0.0, 0.0, 0.0), current_chunk=(0, 0, 0), now_ns=0)
+    return tuple(judge_each_chunk(policy, ctx, search_radius))
+
+
+def judge_each_chunk(
+    policy: LoadingPolicy, ctx: PolicyContext, search_radius: int
+) -> list[tuple[ChunkKey, float]]:
+    """``wanted_chunks`` by asking ``policy`` about every chunk within ``search_radius``."""
     centre = ctx.current_chunk
     others: list[tuple[float, int, ChunkKey]] = []
     for key in neighbours_within(centre, search_radius):

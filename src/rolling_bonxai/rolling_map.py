@@ -313,11 +313,9 @@ class RollingOccupancyMap:
         self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
         self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
-        # The active-chunk lookup table of the last update, and the count of changes to the
-        # active keys it was built at (``_active_keys_changes``, raised wherever one comes
-        # or goes; a dirty flag that flips is no change).
-        self._lut: tuple[int, NDArray[np.int64], NDArray[np.uint8]] | None = None
-        self._active_keys_changes = 0
+        # The active chunks as the update kernel's lookup table: (lowest chunk, table),
+        # kept in step wherever a key comes or goes (``_note_active``); None: rebuild.
+        self._lut: tuple[NDArray[np.int64], NDArray[np.uint8]] | None = None
         self._counters = _Counters()
         self._closed = False
         self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
@@ -588,14 +586,18 @@ class RollingOccupancyMap:
         """Bring the active set in line with the policy. Returns (created, evicted, requested)."""
         ctx = self._context(position)
         wanted = wanted_chunks(self._policy, ctx, _search_radius(self._policy, ctx.current_chunk))
-        self._wanted = {key for key, _ in wanted} | self._pinned
+        priorities = dict(wanted)
+        self._wanted = priorities.keys() | self._pinned
         evicted = self._evict([key for key in self._active if key not in self._wanted])
         if self._io is not None:
             for key in [k for k in self._pending if k not in self._wanted]:
                 if self._io.cancel_load(key):
                     self._pending.discard(key)
         created = requested = 0
-        for key, priority in wanted:
+        # Only chunks neither in memory nor on their way need a look (one face of the
+        # window after a move), in the policy's order.
+        absent = priorities.keys() - self._active.keys() - self._pending
+        for key, priority in [(key, p) for key, p in wanted if key in absent]:
             is_reference = key == ctx.current_chunk
             outcome = self._bring_in(key, _REFERENCE_PRIORITY if is_reference else priority, ctx)
             created += outcome == "created"
@@ -608,7 +610,7 @@ class RollingOccupancyMap:
             return "present"
         if key in self._evicting:  # left and came back before its cells were taken out
             self._active[key] = self._evicting.pop(key)
-            self._active_keys_changes += 1
+            self._note_active(key, True)
             return "present"
         if self._io is not None and self._io.on_disk(key):
             if self._is_stale_on_disk(key, ctx):
@@ -624,7 +626,7 @@ class RollingOccupancyMap:
     def _create_empty(self, key: ChunkKey) -> None:
         """Make ``key`` active as a new, empty chunk (none of its cells is in the grid)."""
         self._active[key] = False
-        self._active_keys_changes += 1
+        self._note_active(key, True)
         self._cell_free.add(key)
 
     def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
@@ -641,7 +643,7 @@ class RollingOccupancyMap:
         """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
         for key in keys:
             self._evicting[key] = self._active.pop(key)
-            self._active_keys_changes += 1
+            self._note_active(key, False)
         return len(keys)
 
     def _drain_evictions(self, count: int, budget_s: float = math.inf) -> None:
@@ -869,28 +871,46 @@ class RollingOccupancyMap:
             self._map.set_blocks(cells.blocks())
         # A chunk served from a pending or failed save may not be on disk yet.
         self._active[key] = result.source == "memory"
-        self._active_keys_changes += 1
+        self._note_active(key, True)
         self._counters.chunks_loaded += 1
         return 1
 
     def _chunk_filter(self) -> ChunkFilter:
-        """The active chunks as the update kernel's lookup table (rebuilt when they change)."""
-        if self._lut is None or self._lut[0] != self._active_keys_changes:
+        """The active chunks as the update kernel's lookup table.
+
+        Built with a margin of the policy's radius plus one around the active chunks, so the
+        window can move that far before the table must be built again; in between, keys
+        that come or go only set or clear their entry (``_note_active``).
+        """
+        if self._lut is None:
             keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64)
             keys = keys.reshape(-1, 3)
-            lut_lo = keys.min(axis=0)
-            active = np.zeros(tuple(int(x) for x in keys.max(axis=0) - lut_lo + 1), np.uint8)
+            margin = self._policy.radius + 1
+            lut_lo = keys.min(axis=0) - margin
+            shape = keys.max(axis=0) + margin - lut_lo + 1
+            active = np.zeros(tuple(int(x) for x in shape), np.uint8)
             if self._active:
                 index = keys - lut_lo
                 active[index[:, 0], index[:, 1], index[:, 2]] = 1
-            self._lut = (self._active_keys_changes, lut_lo, active)
-        _, lut_lo, active = self._lut
+            self._lut = (lut_lo, active)
+        lut_lo, active = self._lut
         return ChunkFilter(
             voxels_per_chunk=self._coords.voxels_per_chunk,
             offset=self._coords.voxel_offset,
             lut_lo=lut_lo,
             active=active,
         )
+
+    def _note_active(self, key: ChunkKey, is_active: bool) -> None:
+        """Keep the lookup table in step with a key that became active or left."""
+        if self._lut is None:
+            return
+        lut_lo, active = self._lut
+        i, j, k = key[0] - int(lut_lo[0]), key[1] - int(lut_lo[1]), key[2] - int(lut_lo[2])
+        if 0 <= i < active.shape[0] and 0 <= j < active.shape[1] and 0 <= k < active.shape[2]:
+            active[i, j, k] = is_active
+        elif is_active:
+            self._lut = None  # outside the table: build it again at the next update
 
     # ------------------------------------------------------------------ queries
     # Every query holds the map lock for reading: safe from any thread while one inserts.

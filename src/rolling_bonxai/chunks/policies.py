@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from rolling_bonxai.chunks.coordinates import as_chunk_key, neighbours_within
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
@@ -443,22 +443,25 @@ def wanted_chunks(
         ValueError: if ``search_radius`` is not an int ≥ 0.
     """
     if type(policy) is NeighborhoodPolicy:  # judges offsets only: the same window anywhere
-        cx, cy, cz = ctx.current_chunk
-        window = _neighbourhood_window(policy, search_radius)
-        return [((cx + dx, cy + dy, cz + dz), p) for (dx, dy, dz), p in window]
+        offsets, priorities = _neighbourhood_window(policy, search_radius)
+        keys = offsets + np.asarray(ctx.current_chunk, dtype=np.int64)
+        columns = (keys[:, 0].tolist(), keys[:, 1].tolist(), keys[:, 2].tolist())
+        return list(zip(zip(*columns, strict=True), priorities, strict=True))
     return judge_each_chunk(policy, ctx, search_radius)
 
 
 @functools.lru_cache(maxsize=4)
 def _neighbourhood_window(
     policy: NeighborhoodPolicy, search_radius: int
-) -> tuple[tuple[ChunkKey, float], ...]:
-    """``wanted_chunks`` around chunk (0, 0, 0): offsets and priorities.
+) -> tuple[NDArray[np.int64], list[float]]:
+    """``wanted_chunks`` around chunk (0, 0, 0): (K, 3) offsets and their K priorities.
 
     Any translation keeps their order, the key tie-break included.
     """
     ctx = PolicyContext(robot_position=(0.0, 0.0, 0.0), current_chunk=(0, 0, 0), now_ns=0)
-    return tuple(judge_each_chunk(policy, ctx, search_radius))
+    window = judge_each_chunk(policy, ctx, search_radius)
+    offsets = np.array([key for key, _ in window], dtype=np.int64).reshape(-1, 3)
+    return offsets, [priority for _, priority in window]
 
 
 def judge_each_chunk(

@@ -79,10 +79,9 @@ class ChunkFilter:
 
     def dirty_chunks(self) -> list[tuple[int, int, int]]:
         """Chunk keys an update touched."""
-        return [
-            (int(i + self.lut_lo[0]), int(j + self.lut_lo[1]), int(m + self.lut_lo[2]))
-            for i, j, m in np.argwhere(self.dirty)
-        ]
+        index = np.unravel_index(np.flatnonzero(self.dirty), self.dirty.shape)
+        keys = np.stack(index, axis=1) + self.lut_lo
+        return [(int(x), int(y), int(z)) for x, y, z in keys.tolist()]
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,50 @@
+"""The update's table of active chunks follows every chunk that comes or goes.
+
+The table is built once with a margin and then kept in step entry by entry: a chunk loaded
+from disk after a move must take points at once, a chunk left behind must not.
+Chunks of 1.6 m (16 voxels of 0.1 m), radius 1; chunk 0 spans [-0.8, 0.8) m per axis.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from rolling_bonxai import RollingOccupancyMap
+from tests.conftest import rolling_params
+
+INTO_CHUNK_1 = np.array([2.0, 0.0, 0.0])  # 1.2 m past the face at 0.8 m: the window moves
+
+
+def blob(centre: tuple[float, float, float], n: int = 50) -> np.ndarray:
+    """(n, 3) points within 0.2 m of ``centre``."""
+    rng = np.random.default_rng(0)
+    return np.asarray(centre) + rng.uniform(-0.2, 0.2, (n, 3))
+
+
+def test_a_chunk_loaded_after_a_move_takes_points_at_once(store_root: Path) -> None:
+    params = rolling_params(store_root)
+    with RollingOccupancyMap(params, deterministic=True) as first:
+        sensor = np.array([3.2, 0.0, 0.0])  # chunk 2
+        first.insert_point_cloud(blob((3.2, 0.5, 0.0)), sensor)
+        assert (2, 0, 0) in first.dirty_chunks()
+    with RollingOccupancyMap(params, deterministic=True) as rm:
+        rm.insert_point_cloud(blob((0.0, 0.5, 0.0)), np.zeros(3))  # window: chunks -1 .. 1
+        assert (2, 0, 0) not in rm.active_chunks()
+        stats = rm.insert_point_cloud(blob((3.0, 0.0, 0.0)), INTO_CHUNK_1)
+        assert stats.transition
+        assert stats.chunks_loaded >= 1  # chunk 2, from the first session's file
+        assert (2, 0, 0) in rm.active_chunks()
+        assert stats.dropped_points == 0
+
+
+def test_a_chunk_left_behind_takes_no_more_points(store_root: Path) -> None:
+    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+        rm.insert_point_cloud(blob((0.0, 0.5, 0.0)), np.zeros(3))
+        assert (-1, 0, 0) in rm.active_chunks()
+        rm.insert_point_cloud(np.zeros((0, 3)), INTO_CHUNK_1)  # window: chunks 0 .. 2
+        assert (-1, 0, 0) not in rm.active_chunks()
+        points = blob((-1.5, 0.0, 0.0))  # chunk -1
+        stats = rm.insert_point_cloud(points, INTO_CHUNK_1)
+        assert stats.dropped_points == len(points)

@@ -310,20 +310,9 @@ def _create_missing_blocks(
     with faulting:
         while True:
             arrays = grid.kernel_arrays
-            start = int(
-                k.create_ray_blocks(
-                    *arrays,
-                    endpoints,
-                    scan.origin,
-                    ray_todo,
-                    start,
-                    n,
-                    offset,
-                    active,
-                    lut_lo,
-                    box,
-                )
-            )
+            start = int(k.create_ray_blocks(
+                *arrays, endpoints, scan.origin, ray_todo, start, n, offset, active, lut_lo, box
+            ))  # fmt: skip
             if start >= endpoints.shape[0]:
                 return
             grid.grow(_blocks_wanted(scan, start))

@@ -64,8 +64,9 @@ class ChunkFilter:
 
     Chunk c (per axis) owns voxels [c*n - offset, (c+1)*n - offset). ``active`` is a dense
     lookup table of chunks starting at chunk ``lut_lo``; ``dirty`` receives a 1 for every
-    chunk an update touched (conservative: a ray through cells already at the clamp
-    counts, so a chunk may be saved once more than strictly needed).
+    chunk an update touched: one of its endpoint cells changed, or a ray passed one of its
+    voxels that is no endpoint of the scan (conservative: a ray through cells already at
+    the clamp counts, so a chunk may be saved once more than strictly needed).
     """
 
     voxels_per_chunk: int

@@ -63,7 +63,7 @@ def serial_pass_blocks(
     stopped, _ = _kernels._mark_rays_range(
         table, coords, logodds, mask, meta, True, endpoints, origin, todo, 0,
         endpoints.shape[0], 1, chunk_n, offset, active, lut_lo, no_box,
-        touched, endpoint_mask, touched_scan, scan_blocks, np.zeros(1, np.int64), touched_scan,
+        touched, endpoint_mask, touched_scan, scan_blocks, np.zeros(1, np.int64), touched_scan, 1,
         np.zeros_like(active),
     )  # fmt: skip
     assert stopped == endpoints.shape[0]

@@ -502,7 +502,8 @@ def insert_scan(
             table, block_coords, logodds, mask, meta, True,
             endpoints, origin, ray_todo, progress[1], n_end, scan_id,
             chunk_n, chunk_offset, active, lut_lo, box,
-            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:], touched_scan, dirty,
+            touched, endpoint_mask, touched_scan, scan_blocks, progress[2:],
+            touched_scan, scan_id, dirty,
         )  # fmt: skip
         ray_voxels += visited
         if stopped_at < n_end:
@@ -577,6 +578,7 @@ def _mark_rays_range(
     target_blocks: np.ndarray,
     target_count: np.ndarray,
     endpoint_scan: np.ndarray,
+    endpoint_mark: Int,
     dirty: np.ndarray,
 ) -> tuple[Int, Int]:
     """Mark the cells that rays ``start .. stop-1`` pass in ``target`` (phase 1 of a scan).
@@ -590,11 +592,13 @@ def _mark_rays_range(
     ``target_scan`` set to ``scan_id``, and are appended to ``target_blocks``
     (``target_count[0]`` of them).
 
-    With chunks on block edges, a block first marked here that holds no endpoint
-    (``endpoint_scan[b]`` is not ``scan_id``: ``touched_scan``, which the other thread may
-    be setting meanwhile; either value it reads gives the same result, as that thread
-    marks the chunk itself) gets its chunk set in ``dirty``; ``mark_ray_chunks`` does the
-    rest.
+    With chunks on block edges, a block first marked here that holds no endpoint of the
+    scan (``endpoint_scan[b]`` is not ``endpoint_mark``, read before ``target_scan[b]`` is
+    set) gets its chunk set in ``dirty``; ``mark_ray_chunks`` does the rest. The serial
+    pass and the first thread give ``touched_scan`` and ``scan_id`` (a block they are first
+    to mark holds no endpoint); the second thread gives its own ``shadow_scan``, which
+    ``mark_endpoint_blocks`` set to ``-scan_id`` for the blocks holding endpoints, so it
+    reads nothing the first thread writes.
 
     Returns:
         (index of the ray it stopped at, ``stop`` when all are done; voxels visited by the
@@ -675,7 +679,7 @@ def _mark_rays_range(
                         complete = False
                         break
                 if target_scan[b] != scan_id:
-                    if mark_at_touch and endpoint_scan[b] != scan_id:
+                    if mark_at_touch and endpoint_scan[b] != endpoint_mark:
                         if x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2:
                             clo0, clo1, clo2, c_active, d0, d1, d2 = _enter_chunk(
                                 x, y, z, chunk_n, chunk_offset, active, lut_lo
@@ -811,6 +815,19 @@ def create_ray_blocks(
     return n_end
 
 
+@njit(cache=True, nogil=True)
+def mark_endpoint_blocks(
+    scan_blocks: np.ndarray, n_endpoint_blocks: Int, shadow_scan: np.ndarray, scan_id: Int
+) -> None:
+    """Set ``shadow_scan`` to ``-scan_id`` for the blocks holding the scan's endpoints.
+
+    For ``mark_rays_two_way``'s second thread (see ``_mark_rays_range``); any value other
+    than ``scan_id`` still means "shadow row not reset in this scan".
+    """
+    for j in range(n_endpoint_blocks):
+        shadow_scan[scan_blocks[j]] = -scan_id
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def mark_rays_two_way(
     table: np.ndarray,
@@ -845,7 +862,8 @@ def mark_rays_two_way(
 
     Neither half creates blocks (rays that need one stay for the serial pass) and each half
     writes only its own arrays (``dirty`` and ``dirty_shadow`` too), so the outcome does
-    not depend on timing; ``apply_ray_misses`` reads both.
+    not depend on timing; ``apply_ray_misses`` reads both. Call ``mark_endpoint_blocks``
+    once per scan first.
     """
     n_end = endpoints.shape[0]
     for half in prange(2):
@@ -854,15 +872,16 @@ def mark_rays_two_way(
                 table, block_coords, logodds, mask, meta, False,
                 endpoints, origin, ray_todo, 0, split, scan_id,
                 chunk_n, chunk_offset, active, lut_lo, box,
-                touched, endpoint_mask, touched_scan, scan_blocks, scan_count, touched_scan, dirty,
+                touched, endpoint_mask, touched_scan, scan_blocks, scan_count,
+                touched_scan, scan_id, dirty,
             )[1]  # fmt: skip
         else:
             visited[1] = _mark_rays_range(
                 table, block_coords, logodds, mask, meta, False,
                 endpoints, origin, ray_todo, split, n_end, scan_id,
                 chunk_n, chunk_offset, active, lut_lo, box,
-                shadow, shadow, shadow_scan, shadow_blocks, shadow_count, touched_scan,
-                dirty_shadow,
+                shadow, shadow, shadow_scan, shadow_blocks, shadow_count,
+                shadow_scan, -scan_id, dirty_shadow,
             )[1]  # fmt: skip
 
 

@@ -213,6 +213,9 @@ def apply_scan(
     parallel = n_end >= _PARALLEL_MIN_RAYS and numba.get_num_threads() >= 2
     run_serial(endpoints_only=parallel)
     if parallel:
+        k.mark_endpoint_blocks(
+            grid.arrays.scan_blocks, progress[3], grid.arrays.shadow_scan, scan_id
+        )
 
         def mark_in_parallel() -> int:
             return _mark_rays_in_parallel(

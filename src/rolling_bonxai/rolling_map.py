@@ -314,7 +314,8 @@ class RollingOccupancyMap:
         self._last_integrate_s = 0.0
         self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
         # The active chunks as the update kernel's lookup table: (lowest chunk, table),
-        # kept in step wherever a key comes or goes (``_note_active``); None: rebuild.
+        # kept in step by ``_activate`` and ``_deactivate``, the only ways a key comes or
+        # goes (a dirty flag may flip in place); None: rebuild.
         self._lut: tuple[NDArray[np.int64], NDArray[np.uint8]] | None = None
         self._counters = _Counters()
         self._closed = False
@@ -586,8 +587,8 @@ class RollingOccupancyMap:
         """Bring the active set in line with the policy. Returns (created, evicted, requested)."""
         ctx = self._context(position)
         wanted = wanted_chunks(self._policy, ctx, _search_radius(self._policy, ctx.current_chunk))
-        priorities = dict(wanted)
-        self._wanted = priorities.keys() | self._pinned
+        wanted_keys = dict(wanted).keys()  # set operations in C, not a Python loop
+        self._wanted = wanted_keys | self._pinned
         evicted = self._evict([key for key in self._active if key not in self._wanted])
         if self._io is not None:
             for key in [k for k in self._pending if k not in self._wanted]:
@@ -596,7 +597,7 @@ class RollingOccupancyMap:
         created = requested = 0
         # Only chunks neither in memory nor on their way need a look (one face of the
         # window after a move), in the policy's order.
-        absent = priorities.keys() - self._active.keys() - self._pending
+        absent = wanted_keys - self._active.keys() - self._pending
         for key, priority in [(key, p) for key, p in wanted if key in absent]:
             is_reference = key == ctx.current_chunk
             outcome = self._bring_in(key, _REFERENCE_PRIORITY if is_reference else priority, ctx)
@@ -609,8 +610,7 @@ class RollingOccupancyMap:
         if key in self._active or key in self._pending:
             return "present"
         if key in self._evicting:  # left and came back before its cells were taken out
-            self._active[key] = self._evicting.pop(key)
-            self._note_active(key, True)
+            self._activate(key, dirty=self._evicting.pop(key))
             return "present"
         if self._io is not None and self._io.on_disk(key):
             if self._is_stale_on_disk(key, ctx):
@@ -625,8 +625,7 @@ class RollingOccupancyMap:
 
     def _create_empty(self, key: ChunkKey) -> None:
         """Make ``key`` active as a new, empty chunk (none of its cells is in the grid)."""
-        self._active[key] = False
-        self._note_active(key, True)
+        self._activate(key, dirty=False)
         self._cell_free.add(key)
 
     def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
@@ -642,8 +641,7 @@ class RollingOccupancyMap:
     def _evict(self, keys: list[ChunkKey]) -> int:
         """Deactivate ``keys`` at once; their cells leave memory in ``_drain_evictions``."""
         for key in keys:
-            self._evicting[key] = self._active.pop(key)
-            self._note_active(key, False)
+            self._evicting[key] = self._deactivate(key)
         return len(keys)
 
     def _drain_evictions(self, count: int, budget_s: float = math.inf) -> None:
@@ -870,8 +868,7 @@ class RollingOccupancyMap:
         if len(cells):
             self._map.set_blocks(cells.blocks())
         # A chunk served from a pending or failed save may not be on disk yet.
-        self._active[key] = result.source == "memory"
-        self._note_active(key, True)
+        self._activate(key, dirty=result.source == "memory")
         self._counters.chunks_loaded += 1
         return 1
 
@@ -880,7 +877,7 @@ class RollingOccupancyMap:
 
         Built with a margin of the policy's radius plus one around the active chunks, so the
         window can move that far before the table must be built again; in between, keys
-        that come or go only set or clear their entry (``_note_active``).
+        that come or go only set or clear their entry (``_activate``, ``_deactivate``).
         """
         if self._lut is None:
             keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64)
@@ -901,7 +898,18 @@ class RollingOccupancyMap:
             active=active,
         )
 
-    def _note_active(self, key: ChunkKey, is_active: bool) -> None:
+    def _activate(self, key: ChunkKey, dirty: bool) -> None:
+        """Add ``key`` to the active chunks, and to the update's lookup table."""
+        self._active[key] = dirty
+        self._set_in_table(key, True)
+
+    def _deactivate(self, key: ChunkKey) -> bool:
+        """Take ``key`` out of the active chunks and the lookup table; returns its dirty flag."""
+        dirty = self._active.pop(key)
+        self._set_in_table(key, False)
+        return dirty
+
+    def _set_in_table(self, key: ChunkKey, is_active: bool) -> None:
         """Keep the lookup table in step with a key that became active or left."""
         if self._lut is None:
             return

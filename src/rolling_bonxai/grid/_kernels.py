@@ -704,6 +704,12 @@ def _mark_rays_range(
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _segment_end(p: Int, block_end: Int, chunk_n: Int, chunk_offset: Int) -> Int:
+    """End (excluded) of the run of voxels up from ``p`` in its chunk, at most ``block_end``."""
+    return min(block_end, ((p + chunk_offset) // chunk_n + 1) * chunk_n - chunk_offset)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _next_edge_step(
     p: Int, o: Int, s: Int, d: Int, n_steps: Int, chunk_n: Int, chunk_offset: Int
 ) -> Int:
@@ -720,7 +726,7 @@ def _next_edge_step(
     if s > 0:
         edge = ((p >> 3) + 1) << 3
         if chunk_n > 0:
-            edge = min(edge, ((p + chunk_offset) // chunk_n + 1) * chunk_n - chunk_offset)
+            edge = _segment_end(p, edge, chunk_n, chunk_offset)
         moves = edge - o
     else:
         edge = (p >> 3) << 3
@@ -1004,12 +1010,6 @@ def apply_ray_misses(
                 created += c
                 changed += x
     return created, changed
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _segment_end(p: Int, block_end: Int, chunk_n: Int, chunk_offset: Int) -> Int:
-    """End (excluded) of the run of voxels from ``p`` that share its chunk and block."""
-    return min(block_end, ((p + chunk_offset) // chunk_n + 1) * chunk_n - chunk_offset)
 
 
 @njit(cache=True, nogil=True)

@@ -274,14 +274,21 @@ class FailingMap(RollingOccupancyMap):
         super()._evict_oldest()
 
 
-def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
-    store_root: Path, no_thread_left: None
-) -> None:
+def failed_idle_step(store_root: Path) -> tuple[FailingMap, dict[ChunkKey, Cells]]:
+    """A map whose idle thread failed its first chunk step after a jump, and the cells of
+    the chunks it left behind."""
     rm = FailingMap(params(store_root))
     rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
     before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
     jump(rm, 40.0)
     wait_until(lambda: rm.failed, "failed")
+    return rm, before
+
+
+def test_an_error_in_the_thread_is_raised_on_the_mapping_thread(
+    store_root: Path, no_thread_left: None
+) -> None:
+    rm, before = failed_idle_step(store_root)
     assert rm._idle is not None
     thread = rm._idle.thread
     assert thread is not None
@@ -334,11 +341,7 @@ def test_ctrl_c_while_an_insert_waits_for_the_idle_chunk_is_held_back(
 def test_close_saves_everything_then_raises_an_error_of_the_thread(
     store_root: Path, no_thread_left: None
 ) -> None:
-    rm = FailingMap(params(store_root))
-    rm.insert_point_cloud(ring_scan(ORIGIN, 1.2), ORIGIN)
-    before = {key: as_dict(*rm.chunk_cells(key)) for key in rm.active_chunks()}
-    jump(rm, 40.0)
-    wait_until(lambda: rm.failed, "failed")
+    rm, before = failed_idle_step(store_root)
     with pytest.raises(StorageError, match="disk is full"):
         rm.close()
     rm.close()  # idempotent, raised once

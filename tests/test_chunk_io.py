@@ -189,8 +189,9 @@ def test_block_copies_save_the_same_file_and_become_cells_once(
     make_io: Callable[..., ChunkIO],
 ) -> None:
     """An eviction's block copies (``ChunkCells.from_blocks``) write byte for byte the file
-    of the same cells given eagerly; their cells are worked out once, on first use; and
-    cells given eagerly turn into block rows that set the same cells."""
+    of the same cells given eagerly, encoded from the rows (the saver makes no cells);
+    their cells are worked out once, on first use; and cells given eagerly turn into block
+    rows that set the same cells."""
     rng = np.random.default_rng(12)
     key: Key = (1, -2, 0)
     eager = random_cells(rng, key, 2500)
@@ -206,7 +207,9 @@ def test_block_copies_save_the_same_file_and_become_cells_once(
     io.submit_save(key, eager)
     assert io.flush(timeout_s=WAIT_S)
     assert _file_store(io).read(key, 0) == lazy_file
-    assert lazy.nbytes == lazy.voxels.nbytes + lazy.logodds.nbytes  # cells replaced copies
+    assert lazy.nbytes == grid.copy_box(lo, hi).nbytes  # saved from the rows as they are
+    voxels, logodds = lazy.voxels, lazy.logodds  # made now, on first use
+    assert lazy.nbytes == voxels.nbytes + logodds.nbytes  # cells replaced copies
     assert lazy.voxels is lazy.voxels and not lazy.voxels.flags.writeable
     assert_same(lazy, eager)
     twin = VoxelGrid()

@@ -192,8 +192,9 @@ def test_a_hot_key_holds_at_most_the_snapshot_being_written_and_the_newest(
     assert_same(file_cells(FileChunkStore(tmp_path / "map"), key), numbered(key, 100))
 
 
-def test_block_copies_count_until_the_saver_turns_them_into_cells(tmp_path: Path) -> None:
-    """An eviction's block copies count at their size; the saver recounts them as cells."""
+def test_block_copies_count_at_their_size_until_written(tmp_path: Path) -> None:
+    """An eviction's block copies count at their size; the saver encodes them as they are
+    (no cells are made), and they stop counting once written."""
     gate = threading.Event()
     store = GatedStore(tmp_path / "map", gate)
     io = ChunkIO(store, CS, num_save_threads=1)
@@ -206,9 +207,9 @@ def test_block_copies_count_until_the_saver_turns_them_into_cells(tmp_path: Path
     copies = lazy.nbytes
     io.submit_save(key, lazy)
     assert store.shard_waiting.wait(WAIT_S)  # encoded, held at the gate
-    assert io.stats().save_backlog_bytes == lazy.nbytes == eager.nbytes != copies
+    assert io.stats().save_backlog_bytes == lazy.nbytes == copies != eager.nbytes
     io.submit_save(key, eager)  # queued behind the write in progress
-    assert io.stats().save_backlog_bytes == 2 * eager.nbytes
+    assert io.stats().save_backlog_bytes == copies + eager.nbytes
     gate.set()
     assert io.flush(timeout_s=WAIT_S)
     assert io.stats().save_backlog_bytes == 0 and io.stats().urgent_saves == 0

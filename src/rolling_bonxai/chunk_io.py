@@ -83,7 +83,7 @@ from rolling_bonxai._interrupts import deferred_sigint
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_key
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import _kernels
-from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.grid.bonxai_format import decode_cells, encode_blocks, encode_cells
 from rolling_bonxai.grid.voxel_grid import BoxBlocks
 from rolling_bonxai.storage.base import ChunkStore
 from rolling_bonxai.types import ChunkKey
@@ -264,6 +264,19 @@ class ChunkCells:
                 voxels, logodds = self._materialized_locked()
                 self._blocks = BoxBlocks.from_cells(voxels, logodds)
             return self._blocks
+
+    def encoded(self, resolution: float) -> bytes:
+        """The chunk's Bonxai file (update ids 0), at ``resolution`` m.
+
+        Encoded straight from the block rows when those are all it holds (an eviction's
+        copies, in file order), else from the cells; the bytes are the same either way.
+        """
+        blocks = self._blocks
+        if blocks is not None and self._voxels is None:
+            data = encode_blocks(blocks.coords, blocks.logodds, blocks.mask, resolution)
+            if data is not None:
+                return data
+        return encode_cells(self.voxels, self.logodds, resolution)
 
     def _materialized(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         voxels, logodds = self._voxels, self._logodds
@@ -1054,13 +1067,7 @@ class ChunkIO:
 
     def _perform(self, key: ChunkKey, op: _SaveOp | _AsideOp) -> None:
         if isinstance(op, _SaveOp):
-            cells = op.cells
-            voxels, logodds = cells.voxels, cells.logodds  # block copies become cells here
-            with self._lock:  # recount: the copies are gone (the claimant holds ``op``)
-                held = cells.nbytes
-                self._backlog_bytes += held - op.nbytes
-                op.nbytes = held
-            data = encode_cells(voxels, logodds, self._resolution)
+            data = op.cells.encoded(self._resolution)
             self._store.write(key, data, self._clock_ns())
             return
         try:

@@ -1207,7 +1207,6 @@ class RollingOccupancyMap:
         """
         if self._io is None:
             return frozenset()
-        from rolling_bonxai.grid.bonxai_format import encode_cells
         from rolling_bonxai.storage.filesystem import FileChunkStore
 
         keys = sorted(self._io.unsaved_keys() | self._io.pending_saves())
@@ -1221,8 +1220,7 @@ class RollingOccupancyMap:
                 snap = self._io.snapshot(key)
                 if snap is None:
                     continue
-                data = encode_cells(snap.voxels, snap.logodds, self._coords.resolution)
-                rescue.write(key, data, self._clock_ns())
+                rescue.write(key, snap.encoded(self._coords.resolution), self._clock_ns())
                 written.append(key)
         log.warning("wrote %d unsaved chunks to %s", len(written), folder)
         return frozenset(written)

@@ -1,5 +1,5 @@
-"""Box kernels (``count_box_cells``, ``remove_box``, ``copy_blocks``; compiled and
-``.py_func``) against a dict model and against ``take_box``."""
+"""Box kernels (``count_box_cells``, ``remove_box``, ``copy_blocks``, the block encoder;
+compiled and ``.py_func``) against a dict model, ``take_box`` and ``encode_cells``."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from rolling_bonxai.grid import _kernels
+from rolling_bonxai.grid.bonxai_format import encode_blocks, encode_cells
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
 
 Voxel = tuple[int, int, int]
@@ -132,3 +133,39 @@ def test_copied_blocks_give_take_box_cells_in_its_order(
         assert blocks.cell_count == sum(inside(v, lo, hi) for v in model), (lo, hi)
     assert grid_cells(grid) == model  # copying removes nothing
     assert VoxelGrid().copy_box(*box((0, 0, 0), (8, 8, 8))).cell_count == 0
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["jit", "py_func"])
+def test_block_copies_encode_to_the_bytes_of_their_cells(
+    compiled: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A saver encodes an eviction's copies straight from the rows: the file is byte for
+    byte ``encode_cells`` of their cells, for aligned, cutting (rows whose cut mask is
+    empty among them), empty and oversized boxes."""
+    for name in ("bonxai_blocks_layout", "bonxai_pack_blocks"):
+        monkeypatch.setattr(_kernels, name, kernel(name, compiled))
+    grid, _ = filled_grid(13)
+    empty_rows = 0
+    for lo, hi in BOXES:
+        blocks = grid.copy_box(*box(lo, hi))
+        empty_rows += int(np.sum(~blocks.mask.any(axis=1)))
+        data = encode_blocks(blocks.coords, blocks.logodds, blocks.mask, 0.05)
+        assert data == encode_cells(*blocks.cells(), 0.05), (lo, hi)
+    assert empty_rows > 0  # the cutting boxes left some rows without cells in the box
+
+
+def test_block_rows_out_of_file_order_are_not_encoded() -> None:
+    """Rows out of Bonxai file order, or a row twice, give None (encode the cells then)."""
+    grid, _ = filled_grid(14)
+    blocks = grid.copy_box(*box((-40, -40, -40), (40, 40, 40)))
+    assert blocks.coords.shape[0] > 8
+    rows = blocks.mask.any(axis=1)
+    coords, logodds, mask = blocks.coords[rows], blocks.logodds[rows], blocks.mask[rows]
+    assert encode_blocks(coords, logodds, mask, 0.1) is not None
+    for order in (np.arange(coords.shape[0])[::-1], np.r_[0, np.arange(coords.shape[0])]):
+        assert encode_blocks(coords[order], logodds[order], mask[order], 0.1) is None
+    # Two rows of one root, inner indices swapped.
+    roots = coords >> 2
+    first = int(np.flatnonzero((roots[1:] == roots[:-1]).all(axis=1))[0])
+    pair = np.array([first + 1, first])
+    assert encode_blocks(coords[pair], logodds[pair], mask[pair], 0.1) is None

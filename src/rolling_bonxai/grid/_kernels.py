@@ -1706,12 +1706,7 @@ def remove_box(
                 if b < 0:
                     continue
                 removed += _box_block_cells(mask, b, bx << 3, by << 3, bz << 3, box, True)
-                left = False
-                for w in range(MASK_WORDS):
-                    if mask[b, w]:
-                        left = True
-                        break
-                if not left:
+                if not _mask_any(mask, b):
                     _remove_block(
                         table, block_coords, logodds, mask, touched, touched_scan, meta, b
                     )
@@ -1814,6 +1809,118 @@ def bonxai_pack(
                 pos += 8
             a = e
         i = j
+    _put_word(out, 0, roots)
+    return pos
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mask_any(mask: np.ndarray, b: Int) -> bool:
+    """Whether row ``b`` of (B, 8) uint64 ``mask`` has any bit set."""
+    for w in range(MASK_WORDS):  # noqa: SIM110 - numba compiles no generator in any()
+        if mask[b, w]:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_inner(block_coords: np.ndarray, b: Int) -> Int:
+    """Inner index (0..63) of block ``b`` within its 32^3 root."""
+    return (
+        (np.int64(block_coords[b, 0]) & 3)
+        | ((np.int64(block_coords[b, 1]) & 3) << 2)
+        | ((np.int64(block_coords[b, 2]) & 3) << 4)
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _same_root(block_coords: np.ndarray, a: Int, b: Int) -> bool:
+    for axis in range(3):
+        if (np.int64(block_coords[a, axis]) >> 2) != (np.int64(block_coords[b, axis]) >> 2):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def bonxai_blocks_layout(block_coords: np.ndarray, mask: np.ndarray) -> tuple[Int, Int, Int, bool]:
+    """Count roots, leaves and cells of block rows, skipping rows with an empty mask.
+
+    Args:
+        block_coords: (B, 3) int32 block coordinates; mask: (B, 8) uint64.
+
+    Returns:
+        (roots, leaves, cells, in_order); in_order is False if the non-empty rows are out of
+        Bonxai file order (roots by (x, y, z), then inner index) or repeat a block.
+    """
+    roots = 0
+    leaves = 0
+    cells = 0
+    prev = -1
+    for b in range(block_coords.shape[0]):
+        if not _mask_any(mask, b):
+            continue
+        for w in range(MASK_WORDS):
+            cells += _popcount(mask[b, w])
+        if prev < 0 or not _same_root(block_coords, prev, b):
+            if prev >= 0:
+                for axis in range(3):
+                    here = np.int64(block_coords[b, axis]) >> 2
+                    there = np.int64(block_coords[prev, axis]) >> 2
+                    if here != there:
+                        if here < there:
+                            return roots, leaves, cells, False
+                        break
+            roots += 1
+        elif _block_inner(block_coords, b) <= _block_inner(block_coords, prev):
+            return roots, leaves, cells, False
+        leaves += 1
+        prev = b
+    return roots, leaves, cells, True
+
+
+@njit(cache=True, nogil=True)
+def bonxai_pack_blocks(
+    block_coords: np.ndarray, logodds: np.ndarray, mask: np.ndarray, out: np.ndarray
+) -> Int:
+    """``bonxai_pack`` from block rows in file order (``bonxai_blocks_layout`` in_order).
+
+    The same words as ``bonxai_pack`` on the rows' cells (``cells_of_blocks``) with update
+    ids 0, with no per-cell coordinates: a leaf's mask is the row's mask. Writes every word
+    of ``out`` (int32, exactly the body size); returns the bytes written.
+    """
+    n = block_coords.shape[0]
+    pos = 4
+    roots = 0
+    b = 0
+    while b < n:
+        if not _mask_any(mask, b):
+            b += 1
+            continue
+        end = b  # rows b .. end-1 share b's root
+        inner_mask = np.uint64(0)
+        while end < n and _same_root(block_coords, b, end):
+            if _mask_any(mask, end):
+                inner_mask |= np.uint64(1) << np.uint64(_block_inner(block_coords, end))
+            end += 1
+        for axis in range(3):
+            _put_word(out, pos + 4 * axis, (np.int64(block_coords[b, axis]) >> 2) << 5)
+        _put_u64_words(out, pos + 12, inner_mask)
+        pos += 20
+        roots += 1
+        for row in range(b, end):
+            if not _mask_any(mask, row):
+                continue
+            for w in range(MASK_WORDS):
+                _put_u64_words(out, pos, mask[row, w])
+                pos += 8
+            for w in range(MASK_WORDS):
+                word = mask[row, w]
+                while word:
+                    ci = w * 64 + _lowest_bit_index(word)
+                    word &= word - np.uint64(1)
+                    out[pos >> 2] = 0  # update id
+                    out[(pos >> 2) + 1] = logodds[row, ci]
+                    pos += 8
+        b = end
     _put_word(out, 0, roots)
     return pos
 

@@ -41,6 +41,7 @@ __all__ = [
     "MIN_RESOLUTION_M",
     "DecodedCells",
     "decode_cells",
+    "encode_blocks",
     "encode_cells",
     "format_header",
 ]
@@ -186,10 +187,54 @@ def encode_cells(
         roots, leaves, in_order = _kernels.bonxai_layout(vox)
         if not in_order:
             raise ValueError(f"duplicate voxel {_first_duplicate(vox)} in voxels")
-    size = 4 + _ROOT_HEAD_BYTES * roots + _LEAF_HEAD_BYTES * leaves + _CELL_BYTES * k
-    words = np.zeros(size // 4, np.int32)  # every field starts at a multiple of 4 bytes
+    words = np.zeros(_body_words(roots, leaves, k), np.int32)
     _kernels.bonxai_pack(vox, lo, ids, words)
-    return header + words.astype("<i4", copy=False).tobytes()
+    return _with_header(header, words)
+
+
+def encode_blocks(
+    block_coords: NDArray[np.int32],
+    logodds: NDArray[np.int32],
+    mask: NDArray[np.uint64],
+    resolution: float,
+) -> bytes | None:
+    """Serialize block rows to the Bonxai ``CellOcc`` format, with no per-cell coordinates.
+
+    The bytes are :func:`encode_cells`' for the rows' cells (each row's set mask bits,
+    ascending), with update ids 0. Rows with an empty mask are skipped.
+
+    Args:
+        block_coords: (B, 3) int32 block coordinates (voxel index >> 3), in Bonxai file
+            order: roots by (x, y, z), then inner index (what ``VoxelGrid.copy_box`` gives).
+        logodds: (B, 512) int32 log-odds rows.
+        mask: (B, 8) uint64 existence masks.
+        resolution: Voxel edge length in metres.
+
+    Returns:
+        The serialized grid, or None if the rows are out of file order or repeat a block
+        (then encode their cells instead).
+
+    Raises:
+        ValueError: On a bad resolution.
+    """
+    header = format_header(resolution)
+    roots, leaves, cells, in_order = _kernels.bonxai_blocks_layout(block_coords, mask)
+    if not in_order:
+        return None
+    words = np.zeros(_body_words(roots, leaves, cells), np.int32)
+    _kernels.bonxai_pack_blocks(block_coords, logodds, mask, words)
+    return _with_header(header, words)
+
+
+def _body_words(roots: _kernels.Int, leaves: _kernels.Int, cells: _kernels.Int) -> int:
+    """32-bit words of a body: root count, roots, leaf masks, cells (all 4-byte aligned)."""
+    size = 4 + _ROOT_HEAD_BYTES * int(roots) + _LEAF_HEAD_BYTES * int(leaves)
+    return (size + _CELL_BYTES * int(cells)) // 4
+
+
+def _with_header(header: bytes, words: NDArray[np.int32]) -> bytes:
+    """The header line, then ``words`` as little-endian bytes (one copy)."""
+    return b"".join((header, words.astype("<i4", copy=False).data))
 
 
 def _file_order(vox: NDArray[np.int32]) -> NDArray[np.intp]:

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.grid import _kernels, _threading
-from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.grid.bonxai_format import decode_cells, encode_blocks, encode_cells
 from rolling_bonxai.grid.occupancy import OccupancyMap
 from rolling_bonxai.grid.rays import ray_voxels
 from rolling_bonxai.grid.scan import _PARALLEL_MIN_RAYS, ChunkFilter
@@ -60,7 +60,9 @@ def warmup() -> None:
     for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
         occupancy.set_blocks(BoxBlocks.from_cells(v, x))  # a load's merge
     lo, hi = np.array([-4, -4, -4]), np.array([4, 4, 4])
-    occupancy.grid.copy_box(lo, hi).cells()  # an eviction, and its saver
+    copies = occupancy.grid.copy_box(lo, hi)  # an eviction, and its saver
+    encode_blocks(copies.coords, copies.logodds, copies.mask, 0.5)
+    copies.cells()
     occupancy.grid.take_box(lo, hi, remove=False)
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)

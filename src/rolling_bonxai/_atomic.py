@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 from pathlib import Path
 
 __all__ = ["fsync_directory", "write_atomic"]
@@ -11,26 +12,34 @@ __all__ = ["fsync_directory", "write_atomic"]
 
 def fsync_directory(directory: Path) -> None:
     """Flush a directory entry change (a rename) to disk."""
-    fd = os.open(directory, os.O_RDONLY)
+    fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
 
 
-def write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes, *, temp_suffix: str = ".tmp") -> None:
     """Replace ``path`` with ``data`` so that a crash leaves either the old or the new file.
+
+    The bytes go to a new temporary file beside ``path`` (``.<name>.<random><temp_suffix>``,
+    so writers never share one), which is fsynced, renamed over ``path``, and the directory
+    fsynced.
 
     Raises:
         OSError: from the filesystem; the old file is then untouched and no temporary
             file is left behind.
     """
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}{temp_suffix}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
-        with tmp.open("wb") as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         tmp.replace(path)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import errno
 import logging
-import os
 import re
 import secrets
 import threading
@@ -50,6 +49,7 @@ from typing import Final
 
 import numpy as np
 
+from rolling_bonxai._atomic import fsync_directory, write_atomic
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.errors import ChunkFormatError, ConfigError, StorageError, StoreMismatchError
@@ -106,37 +106,13 @@ def _storage_error(action: str, path: Path, err: OSError) -> StorageError:
     )
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file, fsync, ``os.replace``, dir fsync.
+    """Write ``data`` to ``path`` crash-safely (:func:`write_atomic`, our temporary suffix).
 
     Raises:
         OSError: On failure; the temporary file is removed and ``path`` is untouched.
     """
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}{_TMP_SUFFIX}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    try:
-        try:
-            view = memoryview(data)
-            while view:
-                written = os.write(fd, view)
-                view = view[written:]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        tmp.replace(path)
-    except BaseException:
-        with suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
+    write_atomic(path, data, temp_suffix=_TMP_SUFFIX)
 
 
 def _writer_name() -> str:
@@ -556,7 +532,7 @@ class FileChunkStore:
                 new_dir = not chunk.parent.is_dir()
                 chunk.parent.mkdir(exist_ok=True)
                 if new_dir:
-                    _fsync_dir(self._root)
+                    fsync_directory(self._root)
             except OSError as err:
                 raise _storage_error("create the chunk folder", chunk.parent, err) from err
             old_stamp_text = self._read_small(stamp_path)
@@ -755,8 +731,8 @@ class FileChunkStore:
                 # index ignores, never an unguarded chunk.
                 for src, ext in sources:
                     src.replace(qdir / f"{base}{ext}")
-                _fsync_dir(qdir)
-                _fsync_dir(chunk.parent)
+                fsync_directory(qdir)
+                fsync_directory(chunk.parent)
             except OSError as err:
                 raise _storage_error("quarantine", chunk, err) from err
             moved = qdir / f"{base}{sources[0][1]}"

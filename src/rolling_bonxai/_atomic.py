@@ -9,6 +9,12 @@ from pathlib import Path
 
 __all__ = ["fsync_directory", "write_atomic"]
 
+WRITE_PIECE_BYTES = 1 << 20
+"""Bytes per ``write`` call: less than a 2 MiB huge page. Measured on this project's Linux
+6.18 VM (docs/decisions.md): one ``write`` of 2 MiB or more into a new file cost 6.8-7.6 ms
+of CPU per 3.4 MB, in pieces of 64 KiB to 1.5 MiB 0.9-1.2 ms (the page cache then takes
+huge folios, most likely, which the kernel must find and clear)."""
+
 
 def fsync_directory(directory: Path) -> None:
     """Flush a directory entry change (a rename) to disk."""
@@ -23,8 +29,8 @@ def write_atomic(path: Path, data: bytes, *, temp_suffix: str = ".tmp") -> None:
     """Replace ``path`` with ``data`` so that a crash leaves either the old or the new file.
 
     The bytes go to a new temporary file beside ``path`` (``.<name>.<random><temp_suffix>``,
-    so writers never share one), which is fsynced, renamed over ``path``, and the directory
-    fsynced.
+    so writers never share one) in pieces of ``WRITE_PIECE_BYTES``; it is fsynced, renamed
+    over ``path``, and the directory fsynced.
 
     Raises:
         OSError: from the filesystem; the old file is then untouched and no temporary
@@ -36,7 +42,7 @@ def write_atomic(path: Path, data: bytes, *, temp_suffix: str = ".tmp") -> None:
         try:
             view = memoryview(data)
             while view:
-                view = view[os.write(fd, view) :]
+                view = view[os.write(fd, view[:WRITE_PIECE_BYTES]) :]
             os.fsync(fd)
         finally:
             os.close(fd)

@@ -1106,13 +1106,10 @@ def _mark_cut_block(
     xa = x0
     while xa < x0 + 8:
         xb = _segment_end(xa, x0 + 8, chunk_n, chunk_offset)
-        row = np.uint64(((1 << (xb - x0)) - 1) ^ ((1 << (xa - x0)) - 1))
         ya = y0
         while ya < y0 + 8:
             yb = _segment_end(ya, y0 + 8, chunk_n, chunk_offset)
-            plane = np.uint64(0)
-            for y in range(ya - y0, yb - y0):
-                plane |= row << np.uint64(8 * y)
+            plane = _plane_bits(xa - x0, xb - x0, ya - y0, yb - y0)
             za = z0
             while za < z0 + 8:
                 zb = _segment_end(za, z0 + 8, chunk_n, chunk_offset)
@@ -1430,19 +1427,35 @@ def box_blocks_in_file_order(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mask_in_box(
-    word: np.uint64, w: Int, x0: Int, y0: Int, z0: Int, box: tuple[Int, Int, Int, Int, Int, Int]
-) -> np.uint64:
-    """The bits of mask word ``w`` of the block at (x0, y0, z0) whose cells lie in ``box``."""
-    rest = word
-    while rest:
-        k = _lowest_bit_index(rest)
-        bit = np.uint64(1) << np.uint64(k)
-        rest ^= bit
-        ci = w * 64 + k
-        if not _in_box(x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box):
-            word ^= bit
-    return word
+def _plane_bits(x_lo: Int, x_hi: Int, y_lo: Int, y_hi: Int) -> np.uint64:
+    """Bits of one mask word (a z layer of a block: bit x + 8 y) in a rectangle of it.
+
+    The rectangle is x in [x_lo, x_hi), y in [y_lo, y_hi), relative to the block, with
+    x_lo, y_lo >= 0 and x_hi, y_hi <= 8.
+    """
+    if x_lo >= x_hi or y_lo >= y_hi:
+        return np.uint64(0)
+    row = np.uint64(((1 << x_hi) - 1) ^ ((1 << x_lo) - 1))
+    plane = np.uint64(0)
+    for y in range(y_lo, y_hi):
+        plane |= row << np.uint64(8 * y)
+    return plane
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box_cut(
+    x0: Int, y0: Int, z0: Int, box: tuple[Int, Int, Int, Int, Int, Int]
+) -> tuple[np.uint64, Int, Int]:
+    """The part of the block at (x0, y0, z0) inside ``box``, as mask words.
+
+    Returns:
+        (plane, w_lo, w_hi): the in-box bits of mask words (z layers) w_lo <= w < w_hi are
+        ``plane``; the other words have none.
+    """
+    plane = _plane_bits(
+        max(box[0] - x0, 0), min(box[3] - x0, 8), max(box[1] - y0, 0), min(box[4] - y0, 8)
+    )
+    return plane, max(box[2] - z0, 0), min(box[5] - z0, 8)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -1472,14 +1485,6 @@ def _emit_cells(
         out_logodds[count] = logodds[row, ci]
         count += 1
     return count
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _block_inside(x0: Int, y0: Int, z0: Int, box: tuple[Int, Int, Int, Int, Int, Int]) -> Any:
-    """Whether the whole block at (x0, y0, z0) lies in ``box``."""
-    return (x0 >= box[0] and x0 + 8 <= box[3] and y0 >= box[1] and y0 + 8 <= box[4]) and (
-        z0 >= box[2] and z0 + 8 <= box[5]
-    )
 
 
 @njit(cache=True, nogil=True)
@@ -1520,11 +1525,12 @@ def take_box_ordered(
         x0 = np.int64(block_coords[b, 0]) << 3
         y0 = np.int64(block_coords[b, 1]) << 3
         z0 = np.int64(block_coords[b, 2]) << 3
-        inside = _block_inside(x0, y0, z0, box)
+        plane, w_lo, w_hi = _box_cut(x0, y0, z0, box)
+        plane = np.uint64(plane)  # a Python int when this kernel runs as .py_func
         any_left = False
         for w in range(MASK_WORDS):
             word = mask[b, w]
-            taken = np.uint64(word if inside else _mask_in_box(word, w, x0, y0, z0, box))
+            taken = word & (plane if w_lo <= w < w_hi else np.uint64(0))
             count = _emit_cells(taken, w, x0, y0, z0, logodds, b, out_voxels, out_logodds, count)
             if remove:
                 meta[META_CELLS] -= _popcount(taken)
@@ -1561,28 +1567,13 @@ def _box_block_cells(
     remove: bool,
 ) -> Int:
     """Cells of block ``b`` (lowest voxel x0, y0, z0) inside ``box``; ``remove`` clears them."""
-    inside = _block_inside(x0, y0, z0, box)
+    plane, w_lo, w_hi = _box_cut(x0, y0, z0, box)
     found = 0
-    for w in range(MASK_WORDS):
+    for w in range(w_lo, w_hi):
         word = mask[b, w]
-        if word == 0:
-            continue
-        if inside:
-            found += _popcount(word)
-            if remove:
-                mask[b, w] = np.uint64(0)
-            continue
-        keep = word
-        while word:
-            k = _lowest_bit_index(word)
-            bit = np.uint64(1) << np.uint64(k)
-            word ^= bit
-            ci = w * 64 + k
-            if _in_box(x0 + (ci & 7), y0 + ((ci >> 3) & 7), z0 + (ci >> 6), box):
-                keep ^= bit
-                found += 1
+        found += _popcount(word & plane)
         if remove:
-            mask[b, w] = keep
+            mask[b, w] = word & ~plane
     return found
 
 
@@ -1640,9 +1631,10 @@ def copy_blocks(
         x0 = np.int64(block_coords[b, 0]) << 3
         y0 = np.int64(block_coords[b, 1]) << 3
         z0 = np.int64(block_coords[b, 2]) << 3
-        inside = _block_inside(x0, y0, z0, box)
+        plane, w_lo, w_hi = _box_cut(x0, y0, z0, box)
+        plane = np.uint64(plane)  # a Python int when this kernel runs as .py_func
         for w in range(MASK_WORDS):
-            word = np.uint64(mask[b, w] if inside else _mask_in_box(mask[b, w], w, x0, y0, z0, box))
+            word = mask[b, w] & (plane if w_lo <= w < w_hi else np.uint64(0))
             out_mask[j, w] = word
             cells += _popcount(word)
         for i in range(LEAF_CELLS):

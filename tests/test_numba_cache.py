@@ -53,6 +53,9 @@ after_warmup = cache_index()
 origin = np.array([0.05, 0.05, 0.05])
 with rolling_bonxai.RollingOccupancyMap(rolling_params(store)) as rm:
     rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+    # Thousands of rays into new space (two marking threads, blocks made by the block
+    # walk) and enough blocks to grow the hash table.
+    rm.insert_point_cloud(ring_scan(origin, 2.4, n=20_000, z_spread=1.5), origin)
     wall = (rm.occupied_voxels() + 0.5) * rm.resolution
     occupied_before = bool(rm.is_occupied(wall).all()) and wall.shape[0] > 0
     for x in np.arange(0.0, 8.01, 0.8):
@@ -169,9 +172,18 @@ def test_second_run_compiles_nothing_new(cache_runs: CacheRuns) -> None:
 
 
 def test_warmup_compiles_every_kernel_the_rolling_map_uses(cache_runs: CacheRuns) -> None:
+    """No kernel, and no new specialization of one (its index file would be rewritten),
+    was compiled after ``warmup()``: a compile in the middle of mapping stalls a scan for
+    seconds on a fresh install."""
     first = cache_runs.first
     missing = sorted(set(first["after_rolling"]) - set(first["after_warmup"]))
     assert missing == []
+    respecialized = sorted(
+        name
+        for name, digest in first["after_rolling"].items()
+        if first["after_warmup"][name] != digest
+    )
+    assert respecialized == []
 
 
 def test_warmup_runs_in_process() -> None:

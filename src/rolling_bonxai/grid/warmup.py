@@ -50,6 +50,19 @@ def warmup() -> None:
     many = np.random.default_rng(0).uniform(-4.0, 4.0, (_PARALLEL_MIN_RAYS, 3))
     for _ in range(2):
         occupancy.insert_point_cloud(many, (0.0, 0.0, 0.0), 5.0, chunk_filter=chunk_filter)
+    # Rays into new space on two threads, at a finer resolution: they reach missing blocks,
+    # which the block walk makes (create_ray_blocks), and the grid's hash table grows.
+    directions = np.random.default_rng(1).normal(size=(_PARALLEL_MIN_RAYS, 3))
+    sphere = 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    fine_filter = ChunkFilter(
+        voxels_per_chunk=40,
+        offset=20,
+        lut_lo=np.array([-1, -1, -1], dtype=np.int64),
+        active=np.ones((3, 3, 3), dtype=np.uint8),
+    )
+    for new_space_filter in (None, fine_filter):
+        fine = OccupancyMap(0.1)
+        fine.insert_point_cloud(sphere, (0.0, 0.0, 0.0), 5.0, chunk_filter=new_space_filter)
     occupancy.is_occupied(points)
     voxels, values = occupancy.cells()
     for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
@@ -63,7 +76,8 @@ def warmup() -> None:
     copies = occupancy.grid.copy_box(lo, hi)  # an eviction, and its saver
     encode_blocks(copies.coords, copies.logodds, copies.mask, 0.5)
     copies.cells()
-    occupancy.grid.take_box(lo, hi, remove=False)
+    in_order = occupancy.grid.take_box(lo, hi, remove=False)
+    encode_cells(_frozen(in_order[0]), _frozen(in_order[1]), 0.5)  # a snapshot's cells
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)
     occupancy.grid.remove_box(lo, hi)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rolling_bonxai.chunks import TransitionState
+from rolling_bonxai.chunks import TransitionState, policies
 from rolling_bonxai.errors import ConfigError
 from rolling_bonxai.grid import OccupancyMap
 from rolling_bonxai.grid.bonxai_format import decode_cells
@@ -314,3 +314,16 @@ def test_a_failed_read_is_retried_and_never_replaced_by_an_empty_chunk(store_roo
         rm.wait_for_loads(timeout_s=30)
         assert victim in rm.active_chunks()
         assert as_dict(*rm.cells()) == before
+
+
+def test_the_window_is_worked_out_when_the_map_is_made_not_in_its_first_scan() -> None:
+    """The neighbourhood window (0.2 s at radius 16) is judged once, at construction."""
+    window = policies._neighbourhood_window
+    window.cache_clear()
+    with RollingOccupancyMap(rolling_params(None, radius=3)) as rm:
+        assert window.cache_info().misses == 1
+        origin = np.array([0.05, 0.05, 0.05])
+        rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+        rm.insert_point_cloud(np.zeros((0, 3)), (3.3, 0.05, 0.05))  # a jump of two chunks
+        info = window.cache_info()
+        assert info.misses == 1 and info.hits >= 2

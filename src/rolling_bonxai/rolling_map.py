@@ -67,6 +67,7 @@ from rolling_bonxai.chunks import (
     TransitionManager,
     TransitionState,
     make_policy,
+    prepare_window,
     wanted_chunks,
 )
 from rolling_bonxai.config import RollingParams
@@ -279,6 +280,7 @@ class RollingOccupancyMap:
             p.rolling.transition_manager.hysteresis_ratio, self._coords
         )
         self._policy = make_loading_policy(p)
+        prepare_window(self._policy, _search_radius(self._policy, (0, 0, 0)))
         self._store: ChunkStore | None = None
         self._io: ChunkIO | None = None
         if p.rolling.asyncio.enable_io:

@@ -28,6 +28,7 @@ from rolling_bonxai.chunks.policies import (
     PolicyContext,
     TemporalNeighborhoodPolicy,
     make_policy,
+    prepare_window,
     wanted_chunks,
 )
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
@@ -56,5 +57,6 @@ __all__ = [
     "make_policy",
     "neighbour_type",
     "neighbours_within",
+    "prepare_window",
     "wanted_chunks",
 ]

@@ -40,6 +40,7 @@ __all__ = [
     "PolicyContext",
     "TemporalNeighborhoodPolicy",
     "make_policy",
+    "prepare_window",
     "wanted_chunks",
 ]
 
@@ -448,6 +449,17 @@ def wanted_chunks(
         columns = (keys[:, 0].tolist(), keys[:, 1].tolist(), keys[:, 2].tolist())
         return list(zip(zip(*columns, strict=True), priorities, strict=True))
     return judge_each_chunk(policy, ctx, search_radius)
+
+
+def prepare_window(policy: LoadingPolicy, search_radius: int) -> None:
+    """Work out now what ``wanted_chunks`` keeps for ``policy`` (the neighbourhood window).
+
+    The first call of ``wanted_chunks`` judges every offset once: 8 ms at radius 4, 0.2 s
+    at radius 16. A map calls this when it is made, so its first scan does not pay it.
+    Other policies keep nothing: they are asked chunk by chunk at every call.
+    """
+    if type(policy) is NeighborhoodPolicy:
+        _neighbourhood_window(policy, search_radius)
 
 
 @functools.lru_cache(maxsize=4)

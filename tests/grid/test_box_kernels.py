@@ -152,6 +152,22 @@ def test_block_copies_encode_to_the_bytes_of_their_cells(
         data = encode_blocks(blocks.coords, blocks.logodds, blocks.mask, 0.05)
         assert data == encode_cells(*blocks.cells(), 0.05), (lo, hi)
     assert empty_rows > 0  # the cutting boxes left some rows without cells in the box
+    # A row without cells, of another root, between two rows of one root: skipped, as the
+    # layout count skips it (the root is written once).
+    blocks = grid.copy_box(*box((-16, -16, -16), (16, 16, 16)))
+    roots = blocks.coords >> 2
+    first = int(np.flatnonzero((roots[1:] == roots[:-1]).all(axis=1))[0])
+    rows = np.r_[first, first + 1]
+    far = np.array([[1000, 1000, 1000]], dtype=np.int32)
+    coords = np.concatenate([blocks.coords[rows[:1]], far, blocks.coords[rows[1:]]])
+    logodds = np.concatenate(
+        [blocks.logodds[rows[:1]], blocks.logodds[:1], blocks.logodds[rows[1:]]]
+    )
+    mask = np.concatenate(
+        [blocks.mask[rows[:1]], np.zeros((1, 8), np.uint64), blocks.mask[rows[1:]]]
+    )
+    kept = (blocks.coords[rows], blocks.logodds[rows], blocks.mask[rows])
+    assert encode_blocks(coords, logodds, mask, 0.05) == encode_blocks(*kept, 0.05)
 
 
 def test_block_rows_out_of_file_order_are_not_encoded() -> None:

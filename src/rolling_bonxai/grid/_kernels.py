@@ -1887,10 +1887,12 @@ def bonxai_pack_blocks(
         if not _mask_any(mask, b):
             b += 1
             continue
-        end = b  # rows b .. end-1 share b's root
+        end = b  # rows b .. end-1 with cells share b's root (as bonxai_blocks_layout reads)
         inner_mask = np.uint64(0)
-        while end < n and _same_root(block_coords, b, end):
+        while end < n:
             if _mask_any(mask, end):
+                if not _same_root(block_coords, b, end):
+                    break
                 inner_mask |= np.uint64(1) << np.uint64(_block_inner(block_coords, end))
             end += 1
         for axis in range(3):

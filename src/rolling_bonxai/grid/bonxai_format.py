@@ -188,8 +188,7 @@ def encode_cells(
         if not in_order:
             raise ValueError(f"duplicate voxel {_first_duplicate(vox)} in voxels")
     words = np.zeros(_body_words(roots, leaves, k), np.int32)
-    _kernels.bonxai_pack(vox, lo, ids, words)
-    return _with_header(header, words)
+    return _with_header(header, words, _kernels.bonxai_pack(vox, lo, ids, words))
 
 
 def encode_blocks(
@@ -222,8 +221,9 @@ def encode_blocks(
     if not in_order:
         return None
     words = np.zeros(_body_words(roots, leaves, cells), np.int32)
-    _kernels.bonxai_pack_blocks(block_coords, logodds, mask, words)
-    return _with_header(header, words)
+    return _with_header(
+        header, words, _kernels.bonxai_pack_blocks(block_coords, logodds, mask, words)
+    )
 
 
 def _body_words(roots: _kernels.Int, leaves: _kernels.Int, cells: _kernels.Int) -> int:
@@ -232,8 +232,17 @@ def _body_words(roots: _kernels.Int, leaves: _kernels.Int, cells: _kernels.Int) 
     return (size + _CELL_BYTES * int(cells)) // 4
 
 
-def _with_header(header: bytes, words: NDArray[np.int32]) -> bytes:
-    """The header line, then ``words`` as little-endian bytes (one copy)."""
+def _with_header(header: bytes, words: NDArray[np.int32], written: _kernels.Int) -> bytes:
+    """The header line, then ``words`` as little-endian bytes (one copy).
+
+    Raises:
+        RuntimeError: if the packer wrote other than the whole body it was sized for (a
+            bug: the layout count and the packer disagree), so no such file is written.
+    """
+    if int(written) != words.nbytes:
+        raise RuntimeError(
+            f"Bonxai packer wrote {int(written)} bytes into a {words.nbytes}-byte body"
+        )
     return b"".join((header, words.astype("<i4", copy=False).data))
 
 

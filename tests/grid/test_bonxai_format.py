@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rolling_bonxai.errors import ChunkFormatError
+from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import (
     CELL_DTYPE,
     DecodedCells,
@@ -138,6 +139,16 @@ def test_header_format(res: float, text: str) -> None:
 def test_header_rejects_bad_resolution(res: float) -> None:
     with pytest.raises(ValueError, match="resolution"):
         format_header(res)
+
+
+def test_a_packer_that_misses_its_body_raises_instead_of_returning_bytes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A packer disagreeing with the layout count (a bug) never yields a file."""
+    real = _kernels.bonxai_pack
+    monkeypatch.setattr(_kernels, "bonxai_pack", lambda *args: real(*args) - 8)
+    with pytest.raises(RuntimeError, match="packer wrote"):
+        encode_cells(EX_VOXELS, EX_LOGODDS, 0.1)
 
 
 def test_encode_rejects_bad_input() -> None:

@@ -211,7 +211,8 @@ def octomap_occupied(tree: Any, wl: Workload) -> NDArray[np.int64]:
     inv = 1.0 / wl.resolution
     cand = np.unique(np.floor(np.concatenate(wl.clouds) * inv).astype(np.int64), axis=0)
     labels = tree.getLabels(np.ascontiguousarray((cand + 0.5) * wl.resolution))
-    return cand[labels == 1]
+    occupied: NDArray[np.int64] = cand[np.asarray(labels) == 1]
+    return occupied
 
 
 def octomap_labels_at(tree: Any, voxels: NDArray[Any], resolution: float) -> NDArray[np.int32]:

@@ -40,6 +40,7 @@ from benchmarks._common import machine_info
 
 from rolling_bonxai.config import RollingParams, dump_params
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells
+from rolling_bonxai.pipeline.run import ScanReport
 from rolling_bonxai.replay import ReplayConfig, run_replay
 from rolling_bonxai.rolling_map import occupancy_options
 from rolling_bonxai.storage.postgres import PostgresChunkStore
@@ -54,7 +55,7 @@ def _chunk_bytes(key: tuple[int, int, int], n: int, seed: int) -> bytes:
     rng = np.random.default_rng(seed)
     lo = np.array(key) * 20
     vox = np.unique(lo + rng.integers(0, 20, size=(n, 3)), axis=0).astype(np.int32)
-    vals = rng.integers(-2_000_000, 3_000_000, size=vox.shape[0]).astype(np.int32)
+    vals = np.asarray(rng.integers(-2_000_000, 3_000_000, size=vox.shape[0]), dtype=np.int32)
     return encode_cells(vox, vals, RES)
 
 
@@ -278,9 +279,12 @@ def latency(base_url: str, folder: Path, scans: int) -> dict[str, Any]:
             }
         )
         times: list[float] = []
+
+        def record(report: ScanReport, into: list[float] = times) -> None:
+            into.append(report.insert_ms)
+
         result = run_replay(
-            ReplayConfig(paths=[LOOP], params=params, max_scans=scans),
-            on_scan=lambda report, into=times: into.append(report.insert_ms),
+            ReplayConfig(paths=[LOOP], params=params, max_scans=scans), on_scan=record
         )
         s = result.summary
         out[name] = {

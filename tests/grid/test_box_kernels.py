@@ -185,3 +185,9 @@ def test_block_rows_out_of_file_order_are_not_encoded() -> None:
     first = int(np.flatnonzero((roots[1:] == roots[:-1]).all(axis=1))[0])
     pair = np.array([first + 1, first])
     assert encode_blocks(coords[pair], logodds[pair], mask[pair], 0.1) is None
+    # One row each of two roots, the later root first.
+    other = int(np.flatnonzero((roots != roots[0]).any(axis=1))[0])
+    pair = np.array([0, other])
+    assert encode_blocks(coords[pair], logodds[pair], mask[pair], 0.1) is not None
+    pair = pair[::-1]
+    assert encode_blocks(coords[pair], logodds[pair], mask[pair], 0.1) is None

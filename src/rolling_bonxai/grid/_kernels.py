@@ -1846,26 +1846,28 @@ def bonxai_blocks_layout(block_coords: np.ndarray, mask: np.ndarray) -> tuple[In
     roots = 0
     leaves = 0
     cells = 0
-    prev = -1
+    prev_root = (np.int64(0), np.int64(0), np.int64(0))
+    prev_inner: Int = -1
     for b in range(block_coords.shape[0]):
         if not _mask_any(mask, b):
             continue
         for w in range(MASK_WORDS):
             cells += _popcount(mask[b, w])
-        if prev < 0 or not _same_root(block_coords, prev, b):
-            if prev >= 0:
-                for axis in range(3):
-                    here = np.int64(block_coords[b, axis]) >> 2
-                    there = np.int64(block_coords[prev, axis]) >> 2
-                    if here != there:
-                        if here < there:
-                            return roots, leaves, cells, False
-                        break
+        root = (
+            np.int64(block_coords[b, 0]) >> 2,
+            np.int64(block_coords[b, 1]) >> 2,
+            np.int64(block_coords[b, 2]) >> 2,
+        )
+        inner = _block_inner(block_coords, b)
+        if leaves == 0 or root != prev_root:
+            if leaves > 0 and root < prev_root:
+                return roots, leaves, cells, False
             roots += 1
-        elif _block_inner(block_coords, b) <= _block_inner(block_coords, prev):
+        elif inner <= prev_inner:
             return roots, leaves, cells, False
         leaves += 1
-        prev = b
+        prev_root = root
+        prev_inner = inner
     return roots, leaves, cells, True
 
 

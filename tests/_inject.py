@@ -92,16 +92,28 @@ def first_steps(functions: list[Callable[..., Any]], run: Callable[[], object]) 
 
 
 def assert_sound(grid: VoxelGrid) -> None:
-    """Array sizes agree, the hash table indexes exactly the used blocks, counts match."""
+    """Array sizes agree, the hash table indexes exactly the used blocks, counts match.
+
+    The free rows are exactly those on the free-row stack, and their masks are empty.
+    """
     arrays = grid._arrays
     capacities = {a.shape[0] for a in arrays[1:]}
     assert capacities == {arrays.capacity}, f"per-block arrays differ in size: {capacities}"
-    blocks = grid.block_count
-    assert blocks <= arrays.capacity and 2 * blocks <= arrays.table.shape[0]
+    rows = grid.row_count
+    assert rows <= arrays.capacity and 2 * rows <= arrays.table.shape[0]
+    coords = arrays.block_coords
+    free = {i for i in range(rows) if coords[i, 0] == k.FREE_ROW}
+    stacked: list[int] = []
+    row = int(grid._meta[k.META_FIRST_FREE])
+    while row >= 0 and len(stacked) <= rows:
+        stacked.append(row)
+        row = int(coords[row, 1])
+    assert sorted(stacked) == sorted(free), "the free-row stack misses or repeats rows"
+    assert grid.block_count == rows - len(free)
     table = arrays.table
     used = table[table[:, 3] != k.EMPTY_SLOT]
     assert sorted(map(tuple, used.tolist())) == sorted(
-        (*map(int, arrays.block_coords[i]), i) for i in range(blocks)
+        (*map(int, coords[i]), i) for i in range(rows) if i not in free
     )
-    bits = int(np.unpackbits(arrays.mask[:blocks].view(np.uint8)).sum())
+    bits = int(np.unpackbits(arrays.mask[:rows].view(np.uint8)).sum())
     assert bits == grid.cell_count

@@ -11,10 +11,13 @@ Data layout (one ``VoxelGrid``):
                                     and block index per slot (index -1 = empty slot); keys are
                                     stored inline so a probe touches one cache line. T is a
                                     power of two, load <= 1/2
-* ``meta``          int64  (2,)     [number of blocks in use, number of existing cells]
+* ``meta``          int64  (4,)     [rows in use, existing cells, free rows, first free row]
 
 Cell index inside a block: ``(x & 7) | (y & 7) << 3 | (z & 7) << 6`` (Bonxai's leaf index).
-Blocks ``0 .. meta[0]-1`` are in use; removing one moves the last block into its place.
+Rows ``0 .. meta[0]-1`` hold a block each or are free. Removing a block frees its row in
+place (nothing moves): the row's coordinate becomes ``(FREE_ROW, next free row or -1, 0)``,
+a stack of free rows that new blocks take first, so a free row never matches a lookup (block
+coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero.
 
 Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
 Capacity is never grown inside a kernel: long kernels check before each step that the
@@ -37,8 +40,12 @@ MASK_WORDS = 8
 EMPTY_SLOT = -1
 
 # Indices into the ``meta`` array.
-META_BLOCKS = 0
+META_ROWS = 0
 META_CELLS = 1
+META_FREE_ROWS = 2
+META_FIRST_FREE = 3
+META_SIZE = 4
+FREE_ROW = -(2**31)  # block_coords[row, 0] of a free row
 
 # Indices into the ``counters`` array of ``insert_scan``.
 COUNT_DROPPED = 0
@@ -95,9 +102,14 @@ def _create_block(
     by: Int,
     bz: Int,
 ) -> Int:
-    """Allocate an empty block in ``slot`` (the caller checked capacity)."""
-    b = meta[META_BLOCKS]
-    meta[META_BLOCKS] = b + 1
+    """Allocate an empty block in ``slot``, in the last freed row if any (capacity checked)."""
+    b = meta[META_FIRST_FREE]
+    if b >= 0:
+        meta[META_FIRST_FREE] = block_coords[b, 1]
+        meta[META_FREE_ROWS] -= 1
+    else:
+        b = meta[META_ROWS]
+        meta[META_ROWS] = b + 1
     table[slot, 0] = bx
     table[slot, 1] = by
     table[slot, 2] = bz
@@ -137,9 +149,11 @@ def _get_or_create_block(
 
 
 @njit(cache=True, nogil=True)
-def rebuild_table(table: np.ndarray, block_coords: np.ndarray, n_blocks: Int) -> None:
-    """Fill an all-empty ``table`` with blocks ``0 .. n_blocks-1``."""
-    for b in range(n_blocks):
+def rebuild_table(table: np.ndarray, block_coords: np.ndarray, n_rows: Int) -> None:
+    """Fill an all-empty ``table`` with the blocks of rows ``0 .. n_rows-1`` (free rows skipped)."""
+    for b in range(n_rows):
+        if block_coords[b, 0] == FREE_ROW:
+            continue
         slot = _find_slot(
             table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
         )
@@ -169,7 +183,21 @@ def _table_remove_slot(table: np.ndarray, block_coords: np.ndarray, slot: Int) -
 
 
 @njit(cache=True, nogil=True)
-def _remove_block(
+def _free_block(table: np.ndarray, block_coords: np.ndarray, meta: np.ndarray, b: Int) -> None:
+    """Remove block ``b``, whose masks are empty, and free its row; no other row moves."""
+    slot = _find_slot(
+        table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
+    )
+    _table_remove_slot(table, block_coords, slot)
+    block_coords[b, 0] = FREE_ROW
+    block_coords[b, 1] = meta[META_FIRST_FREE]
+    block_coords[b, 2] = 0
+    meta[META_FIRST_FREE] = b
+    meta[META_FREE_ROWS] += 1
+
+
+@njit(cache=True, nogil=True)
+def compact_rows(
     table: np.ndarray,
     block_coords: np.ndarray,
     logodds: np.ndarray,
@@ -177,25 +205,30 @@ def _remove_block(
     touched: np.ndarray,
     touched_scan: np.ndarray,
     meta: np.ndarray,
-    b: Int,
 ) -> None:
-    """Remove block ``b``; the last block takes its index."""
-    slot = _find_slot(
-        table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
-    )
-    _table_remove_slot(table, block_coords, slot)
-    last = meta[META_BLOCKS] - 1
-    if b != last:
-        last_slot = _find_slot(
+    """Move the last blocks into the free rows until rows ``0 .. blocks-1`` hold every block."""
+    hole = 0
+    last = meta[META_ROWS] - 1
+    while True:
+        while hole < last and block_coords[hole, 0] != FREE_ROW:
+            hole += 1
+        while last > hole and block_coords[last, 0] == FREE_ROW:
+            last -= 1
+        if hole >= last:
+            break
+        slot = _find_slot(
             table, block_coords, block_coords[last, 0], block_coords[last, 1], block_coords[last, 2]
         )
-        table[last_slot, 3] = b
-        block_coords[b, :] = block_coords[last, :]
-        logodds[b, :] = logodds[last, :]
-        mask[b, :] = mask[last, :]
-        touched[b, :] = touched[last, :]
-        touched_scan[b] = touched_scan[last]
-    meta[META_BLOCKS] = last
+        table[slot, 3] = hole
+        block_coords[hole, :] = block_coords[last, :]
+        logodds[hole, :] = logodds[last, :]
+        mask[hole, :] = mask[last, :]
+        touched[hole, :] = touched[last, :]
+        touched_scan[hole] = touched_scan[last]
+        block_coords[last, 0] = FREE_ROW
+    meta[META_ROWS] -= meta[META_FREE_ROWS]
+    meta[META_FREE_ROWS] = 0
+    meta[META_FIRST_FREE] = -1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -437,7 +470,7 @@ def insert_scan(
 
     if progress[0] == 0:
         for i in range(progress[1], n_end):
-            if (meta[META_BLOCKS] + 1) > cap_blocks or 2 * (meta[META_BLOCKS] + 1) > cap_table:
+            if (meta[META_ROWS] + 1) > cap_blocks or 2 * (meta[META_ROWS] + 1) > cap_table:
                 progress[1] = i
                 counters[COUNT_DROPPED] += dropped
                 counters[COUNT_CHANGED] += changed
@@ -541,7 +574,7 @@ def _ray_of(
 @njit(cache=True, nogil=True, inline="always")
 def _ray_fits(n_steps: Int, meta: np.ndarray, block_coords: np.ndarray, table: np.ndarray) -> Any:
     """Whether the worst case of a ray (one new block per step) fits the capacity."""
-    worst = meta[META_BLOCKS] + n_steps + 1
+    worst = meta[META_ROWS] + n_steps + 1
     return worst <= block_coords.shape[0] and 2 * worst <= table.shape[0]
 
 
@@ -1243,7 +1276,7 @@ def set_cells(
     cap_blocks = block_coords.shape[0]
     cap_table = table.shape[0]
     for i in range(progress[0], voxels.shape[0]):
-        if (meta[META_BLOCKS] + 1) > cap_blocks or 2 * (meta[META_BLOCKS] + 1) > cap_table:
+        if (meta[META_ROWS] + 1) > cap_blocks or 2 * (meta[META_ROWS] + 1) > cap_table:
             progress[0] = i
             return False
         x = np.int64(voxels[i, 0])
@@ -1338,12 +1371,13 @@ def set_blocks(
             uint64.
     """
     for j in range(coords.shape[0]):
-        before = meta[META_BLOCKS]
-        b = _get_or_create_block(
-            table, block_coords, logodds, mask, touched, touched_scan, meta,
-            coords[j, 0], coords[j, 1], coords[j, 2],
-        )  # fmt: skip
-        if meta[META_BLOCKS] != before:  # a new, empty block: copy the row
+        slot = _find_slot(table, block_coords, coords[j, 0], coords[j, 1], coords[j, 2])
+        b = table[slot, 3]
+        if b < 0:  # a new block: copy the row
+            b = _create_block(
+                table, block_coords, logodds, mask, touched, touched_scan, meta,
+                slot, coords[j, 0], coords[j, 1], coords[j, 2],
+            )  # fmt: skip
             for i in range(LEAF_CELLS):
                 logodds[b, i] = values[j, i]
             for w in range(MASK_WORDS):
@@ -1405,7 +1439,7 @@ def box_blocks_in_file_order(
     span = 1
     for axis in range(3):
         span *= ((hi[axis] - 1) >> 3) - (lo[axis] >> 3) + 1
-    order = np.zeros(min(span, meta[META_BLOCKS]), dtype=np.int64)
+    order = np.zeros(min(span, meta[META_ROWS]), dtype=np.int64)
     n = 0
     for rx in range(lo[0] >> 5, ((hi[0] - 1) >> 5) + 1):
         for ry in range(lo[1] >> 5, ((hi[1] - 1) >> 5) + 1):
@@ -1518,8 +1552,6 @@ def take_box_ordered(
     """
     box = _box(lo, hi)
     order = box_blocks_in_file_order(table, block_coords, meta, lo, hi)
-    emptied = np.zeros(order.shape[0], dtype=np.int64)
-    n_emptied = 0
     count: Int = 0
     for b in order:
         x0 = np.int64(block_coords[b, 0]) << 3
@@ -1538,12 +1570,7 @@ def take_box_ordered(
                 if word ^ taken:
                     any_left = True
         if remove and not any_left:
-            emptied[n_emptied] = b
-            n_emptied += 1
-    # Highest index first: the last block, moved into each hole, is never one still to go.
-    emptied = np.sort(emptied[:n_emptied])
-    for j in range(n_emptied - 1, -1, -1):
-        _remove_block(table, block_coords, logodds, mask, touched, touched_scan, meta, emptied[j])
+            _free_block(table, block_coords, meta, b)
     return count
 
 
@@ -1685,9 +1712,8 @@ def remove_box(
 ) -> Int:
     """Delete every cell in the voxel box [lo, hi) and the blocks left empty; no output.
 
-    The same cells and blocks go as with ``take_box_ordered(..., remove=True)``; only the
-    indices of the remaining blocks may differ (each removal moves the last block into
-    the hole). Returns the number of cells deleted.
+    The same cells and blocks go as with ``take_box_ordered(..., remove=True)``, and their
+    rows are freed. Returns the number of cells deleted.
     """
     box = _box(lo, hi)
     removed = 0
@@ -1699,9 +1725,7 @@ def remove_box(
                     continue
                 removed += _box_block_cells(mask, b, bx << 3, by << 3, bz << 3, box, True)
                 if not _mask_any(mask, b):
-                    _remove_block(
-                        table, block_coords, logodds, mask, touched, touched_scan, meta, b
-                    )
+                    _free_block(table, block_coords, meta, b)
     meta[META_CELLS] -= removed
     return removed
 

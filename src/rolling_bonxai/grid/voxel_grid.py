@@ -52,7 +52,7 @@ class _GridArrays(NamedTuple):
     """Every per-block array and the hash table; replaced as a whole, never field by field.
 
     All per-block arrays have the same first dimension (the block capacity); the table maps
-    block coordinates to rows ``0 .. block_count-1``.
+    block coordinates to rows ``0 .. row_count-1``, except the free ones.
     """
 
     table: NDArray[np.int32]
@@ -167,7 +167,8 @@ class VoxelGrid:
         else:
             views = (r[:capacity] for r in room)
             self._storage = _Storage(_GridArrays._make((arrays.table, *views)), room)
-        self._meta = np.zeros(2, dtype=np.int64)
+        self._meta = np.zeros(k.META_SIZE, dtype=np.int64)
+        self._meta[k.META_FIRST_FREE] = -1
 
     @property
     def _arrays(self) -> _GridArrays:
@@ -177,7 +178,12 @@ class VoxelGrid:
     @property
     def block_count(self) -> int:
         """Number of allocated 8^3 blocks."""
-        return int(self._meta[k.META_BLOCKS])
+        return int(self._meta[k.META_ROWS] - self._meta[k.META_FREE_ROWS])
+
+    @property
+    def row_count(self) -> int:
+        """Rows in use: one per block, plus the rows of removed blocks that new ones reuse."""
+        return int(self._meta[k.META_ROWS])
 
     @property
     def cell_count(self) -> int:
@@ -246,7 +252,7 @@ class VoxelGrid:
         All-or-nothing: the new arrays are built aside and swapped in with one assignment.
         """
         old = self._storage
-        used = self.block_count
+        used = self.row_count
         needed = used + int(extra_blocks)
         grown = old
         if needed > old.arrays.capacity:
@@ -270,15 +276,18 @@ class VoxelGrid:
         if room is None:
             return contextlib.nullcontext()
         meta = self._meta
-        return populated_ahead(room, lambda: int(meta[k.META_BLOCKS]), rows_ahead)
+        return populated_ahead(room, lambda: int(meta[k.META_ROWS]), rows_ahead)
 
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
-        Cells are unchanged; the next growth starts again from this size. The pages of a
+        Cells are unchanged, but blocks move into the free rows first, so the order of
+        :meth:`cells` changes. The next growth starts again from this size. The pages of a
         reservation past the used blocks go back to the system. All-or-nothing, like
-        :meth:`grow`.
+        :meth:`grow` (the moves are one kernel call, before any array is replaced).
         """
+        if self._meta[k.META_FREE_ROWS]:
+            k.compact_rows(*self.kernel_arrays)
         old = self._storage
         used = self.block_count
         shrunk = old
@@ -318,7 +327,7 @@ class VoxelGrid:
             (K, 3) int32 voxels and (K,) int32 log-odds, grouped by block.
         """
         a = self._arrays
-        args = (a.block_coords, a.logodds, a.mask, self.block_count)
+        args = (a.block_coords, a.logodds, a.mask, self.row_count)
         count = k.gather_cells(
             *args,
             min_logodds,

@@ -31,7 +31,7 @@ def warmup() -> None:
 
     Covers the scan update (with and without the chunk filter, serial and two-thread ray
     marking), queries, extraction,
-    eviction, the Bonxai encoder and decoder, for writable and read-only inputs alike (the
+    eviction, compaction, the Bonxai encoder and decoder, for writable and read-only inputs alike (the
     I/O workers hand read-only arrays around). Logs numba's threading layer, known after
     the first parallel kernel (see ``grid._threading``).
     """
@@ -81,4 +81,5 @@ def warmup() -> None:
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)
     occupancy.grid.remove_box(lo, hi)
+    occupancy.grid.shrink_to_fit()  # moves blocks into the rows the removals freed
     ray_voxels((0, 0, 0), (3, 1, 0))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -147,3 +148,29 @@ def test_mapping_into_freed_rows_gives_the_cells_of_a_compacted_grid() -> None:
     assert free0 > 0 and free1 == 0  # one map mapped into free rows, the other never had any
     assert v0.shape[0] > 10_000
     assert np.array_equal(v0, v1) and np.array_equal(l0, l1)
+
+
+def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A scan into new space faults new rows in on a thread, unless free rows can hold it."""
+    faulted: list[int] = []
+    faulting_ahead = VoxelGrid.faulting_ahead
+
+    def spy(grid: VoxelGrid, rows_ahead: int) -> Any:
+        faulted.append(rows_ahead)
+        return faulting_ahead(grid, rows_ahead)
+
+    monkeypatch.setattr(VoxelGrid, "faulting_ahead", spy)
+    rng = np.random.default_rng(8)
+    directions = rng.normal(size=(3000, 3))
+    points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    m = OccupancyMap(0.05)  # fine voxels: long rays, many blocks each
+    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
+    assert len(faulted) == 1  # a cold scan: new rows
+    blocks = m.grid.block_count
+    assert blocks > 2 * points.shape[0]  # more than the scan's estimate of new blocks
+    m.grid.remove_box(np.full(3, -1000, np.int64), np.full(3, 1000, np.int64))
+    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
+    assert len(faulted) == 1  # the same blocks again, all in free rows: no thread
+    assert m.grid.block_count == blocks and m.grid.row_count == blocks

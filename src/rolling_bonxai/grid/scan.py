@@ -31,8 +31,8 @@ __all__ = [
 
 _INT32_LIMIT = 2.0**31
 _PARALLEL_MIN_RAYS = 1024  # below this, marking rays on two threads does not pay
-_PREFAULT_MIN_RAYS = 256  # fewer rays waiting for new blocks: not worth a faulting thread
 _PREFAULT_ROWS_PER_RAY = 2  # the cold street scan makes 2.1 new blocks per ray
+_PREFAULT_MIN_ROWS = 512  # fewer new rows expected (256 rays): not worth a faulting thread
 _PREFAULT_MAX_ROWS = 8192  # resident rows beyond the blocks in use: at most ~19 MB
 
 
@@ -304,12 +304,14 @@ def _create_missing_blocks(
     """Create the blocks the rays still to mark need, in the serial pass's order.
 
     Many new blocks (a first scan, a scan into unmapped space) mean many first writes of
-    fresh memory: a second thread faults their pages in meanwhile.
+    fresh memory: a second thread faults their pages in meanwhile. The rows of removed
+    blocks (a rolling map's evictions) are resident already and are taken first.
     """
     waiting = int(np.count_nonzero(ray_todo))
+    new_rows = _PREFAULT_ROWS_PER_RAY * waiting - grid.free_row_count
     faulting: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
-    if waiting >= _PREFAULT_MIN_RAYS:
-        faulting = grid.faulting_ahead(min(_PREFAULT_MAX_ROWS, _PREFAULT_ROWS_PER_RAY * waiting))
+    if new_rows >= _PREFAULT_MIN_ROWS:
+        faulting = grid.faulting_ahead(min(_PREFAULT_MAX_ROWS, new_rows))
     start = 0
     with faulting:
         while True:

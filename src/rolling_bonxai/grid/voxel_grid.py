@@ -186,6 +186,11 @@ class VoxelGrid:
         return int(self._meta[k.META_ROWS])
 
     @property
+    def free_row_count(self) -> int:
+        """Rows of removed blocks, which the next new blocks take before any new row."""
+        return int(self._meta[k.META_FREE_ROWS])
+
+    @property
     def cell_count(self) -> int:
         """Number of existing (observed) cells."""
         return int(self._meta[k.META_CELLS])
@@ -268,9 +273,10 @@ class VoxelGrid:
         """While in the block, fault in the rows the grid is about to use, on a thread.
 
         For a caller about to create many blocks: their first writes would otherwise fault
-        each page in on the creating thread. Rows up to ``rows_ahead`` past the block count
+        each page in on the creating thread. Rows up to ``rows_ahead`` past the row count
         become resident (contents unchanged), so at most that many unused rows stay
-        resident afterwards. Nothing happens outside a reservation.
+        resident afterwards; the free rows, which new blocks take first, are resident
+        already. Nothing happens outside a reservation.
         """
         room = self._storage.room
         if room is None:

@@ -31,8 +31,9 @@ def warmup() -> None:
 
     Covers the scan update (with and without the chunk filter, serial and two-thread ray
     marking), queries, extraction, eviction, compaction, the Bonxai encoder and decoder,
-    for writable and read-only inputs alike (the I/O workers hand read-only arrays around). Logs numba's threading layer, known after
-    the first parallel kernel (see ``grid._threading``).
+    for writable and read-only inputs alike (the I/O workers hand read-only arrays around).
+    Logs numba's threading layer, known after the first parallel kernel (see
+    ``grid._threading``).
     """
     points = np.array([[1.0, 0.2, 0.1], [0.1, 3.0, 0.2], [9.0, 0.0, 0.0]])
     occupancy = OccupancyMap(0.5)

@@ -408,9 +408,9 @@ class VoxelGrid:
         if self.block_count and np.all(box_hi > box_lo):
             order = k.box_blocks_in_file_order(a.table, a.block_coords, self._meta, box_lo, box_hi)
         count = order.shape[0]
-        coords = np.empty((count, 3), dtype=np.int32)  # copy_blocks writes every element
-        logodds = np.empty((count, k.LEAF_CELLS), dtype=np.int32)
-        mask = np.empty((count, k.MASK_WORDS), dtype=np.uint64)
+        coords = np.zeros((count, 3), dtype=np.int32)
+        logodds = np.zeros((count, k.LEAF_CELLS), dtype=np.int32)
+        mask = np.zeros((count, k.MASK_WORDS), dtype=np.uint64)
         cells = 0
         if count:
             cells = int(

@@ -108,8 +108,7 @@ def assert_sound(grid: VoxelGrid) -> None:
     while row >= 0 and len(stacked) <= rows:
         stacked.append(row)
         row = int(coords[row, 1])
-    assert len(set(stacked)) == len(stacked) and set(stacked) <= free, "a bad free-row stack"
-    assert len(free) == len(stacked) + grid.pinned_row_count, "free rows neither stacked nor pinned"
+    assert sorted(stacked) == sorted(free), "the free-row stack misses or repeats rows"
     assert grid.block_count == rows - len(free)
     table = arrays.table
     used = table[table[:, 3] != k.EMPTY_SLOT]

@@ -84,7 +84,7 @@ from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_ke
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_blocks, encode_cells
-from rolling_bonxai.grid.voxel_grid import BoxBlocks, RowHandover
+from rolling_bonxai.grid.voxel_grid import BoxBlocks
 from rolling_bonxai.storage.base import ChunkStore
 from rolling_bonxai.types import ChunkKey
 
@@ -176,11 +176,10 @@ class ChunkCells:
     caller must not write through views it made earlier). A snapshot handed to
     :meth:`ChunkIO.submit_save` therefore cannot change afterwards.
 
-    :meth:`from_blocks` builds one from block copies instead, and :meth:`from_handover`
-    from copies whose rows are still in the grid (what an eviction hands over): the rest of
-    the copies, then the cells, are made on first use, on whichever thread needs them first
-    (the saver, usually), once, and replace what came before. :meth:`blocks` goes the other
-    way (a loader prepares the block rows a load is merged with) and keeps both.
+    :meth:`from_blocks` builds one from block copies instead (what an eviction hands over):
+    the cells are then worked out on first use, on whichever thread needs them first (the
+    saver, usually), once, and then replace the copies. :meth:`blocks` goes the other way
+    (a loader prepares the block rows a load is merged with) and keeps both.
 
     Attributes:
         voxels: (K, 3) int32 GLOBAL voxel indices (not chunk-relative), unique.
@@ -191,16 +190,7 @@ class ChunkCells:
             differ.
     """
 
-    __slots__ = (
-        "_blocks",
-        "_box",
-        "_count",
-        "_handover",
-        "_keep_blocks",
-        "_lock",
-        "_logodds",
-        "_voxels",
-    )
+    __slots__ = ("_blocks", "_box", "_count", "_keep_blocks", "_lock", "_logodds", "_voxels")
 
     def __init__(self, voxels: NDArray[np.int32], logodds: NDArray[np.int32]) -> None:
         vox = _frozen_int32("voxels", voxels, 2)
@@ -212,7 +202,6 @@ class ChunkCells:
         self._voxels: NDArray[np.int32] | None = vox
         self._logodds: NDArray[np.int32] | None = lo
         self._blocks: BoxBlocks | None = None
-        self._handover: RowHandover | None = None
         self._box: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
         self._count = int(lo.shape[0])
         self._lock = threading.Lock()
@@ -223,25 +212,11 @@ class ChunkCells:
         cls, blocks: BoxBlocks, lo: NDArray[np.int64], hi: NDArray[np.int64]
     ) -> ChunkCells:
         """The cells of ``blocks``, copied from the voxel box [lo, hi) (computed lazily)."""
-        return cls._lazy(blocks, lo, hi)
-
-    @classmethod
-    def from_handover(
-        cls, handover: RowHandover, lo: NDArray[np.int64], hi: NDArray[np.int64]
-    ) -> ChunkCells:
-        """The cells of an eviction's ``handover``, from the voxel box [lo, hi) (lazily)."""
-        return cls._lazy(handover, lo, hi)
-
-    @classmethod
-    def _lazy(
-        cls, source: BoxBlocks | RowHandover, lo: NDArray[np.int64], hi: NDArray[np.int64]
-    ) -> ChunkCells:
         cells = cls.__new__(cls)
         cells._voxels = cells._logodds = None
-        cells._blocks = source if isinstance(source, BoxBlocks) else None
-        cells._handover = source if isinstance(source, RowHandover) else None
+        cells._blocks = blocks
         cells._box = (np.asarray(lo, dtype=np.int64).copy(), np.asarray(hi, dtype=np.int64).copy())
-        cells._count = source.cell_count
+        cells._count = blocks.cell_count
         cells._lock = threading.Lock()
         cells._keep_blocks = False
         return cells
@@ -272,15 +247,8 @@ class ChunkCells:
     @property
     def nbytes(self) -> int:
         """Bytes held: the two arrays and the block rows, whichever exist."""
-        voxels, logodds, blocks, handover = (
-            self._voxels,
-            self._logodds,
-            self._blocks,
-            self._handover,
-        )
+        voxels, logodds, blocks = self._voxels, self._logodds, self._blocks
         held = blocks.nbytes if blocks is not None else 0
-        if handover is not None:
-            held += handover.nbytes
         if voxels is not None and logodds is not None:
             held += int(voxels.nbytes + logodds.nbytes)
         return held
@@ -292,7 +260,6 @@ class ChunkCells:
             return blocks
         with self._lock:
             self._keep_blocks = True  # a load merges them: the saver must not drop them
-            self._take_handover_locked()
             if self._blocks is None:
                 voxels, logodds = self._materialized_locked()
                 self._blocks = BoxBlocks.from_cells(voxels, logodds)
@@ -304,9 +271,6 @@ class ChunkCells:
         Encoded straight from the block rows when those are all it holds (an eviction's
         copies, in file order), else from the cells; the bytes are the same either way.
         """
-        if self._handover is not None:
-            with self._lock:
-                self._take_handover_locked()
         blocks = self._blocks
         if blocks is not None and self._voxels is None:
             data = encode_blocks(blocks.coords, blocks.logodds, blocks.mask, resolution)
@@ -321,15 +285,8 @@ class ChunkCells:
         with self._lock:  # a saver and a loader may both ask first
             return self._materialized_locked()
 
-    def _take_handover_locked(self) -> None:
-        handover = self._handover
-        if handover is not None:
-            self._blocks = handover.copy()  # the grid rows it waited for, copied here
-            self._handover = None
-
     def _materialized_locked(self) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
         if self._voxels is None or self._logodds is None:
-            self._take_handover_locked()
             assert self._blocks is not None
             vox, values = self._blocks.cells()
             vox.flags.writeable = False

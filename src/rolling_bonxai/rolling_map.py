@@ -75,7 +75,6 @@ from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
 from rolling_bonxai.grid.scan import as_points, scan_endpoints
-from rolling_bonxai.grid.voxel_grid import RowHandover
 from rolling_bonxai.storage.base import ChunkStore, is_database_url, open_store
 from rolling_bonxai.types import ChunkKey
 
@@ -307,12 +306,7 @@ class RollingOccupancyMap:
         self._wanted: set[ChunkKey] = set()
         self._pinned: set[ChunkKey] = set()  # made resident on request, beyond the policy
         self._pending: set[ChunkKey] = set()
-        # Deactivated chunks whose cells are still in the grid -> dirty, or the handover of
-        # their saved snapshot once it is queued (the removal pins its rows, ``_evict_oldest``).
-        self._evicting: dict[ChunkKey, bool | RowHandover] = {}
-        # Rows the savers copied, to free on the mapping thread (appended by any thread).
-        self._released_rows: deque[NDArray[np.int64]] = deque()
-        self._pinned_handovers: list[RowHandover] = []  # pinned rows not yet released
+        self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
         # Chunks in memory (active or evicting) known to hold no cell: created empty and not
         # written to since. Taking one out of the grid needs no work.
         self._cell_free: set[ChunkKey] = set()
@@ -618,10 +612,7 @@ class RollingOccupancyMap:
         if key in self._active or key in self._pending:
             return "present"
         if key in self._evicting:  # left and came back before its cells were taken out
-            state = self._evicting.pop(key)
-            if isinstance(state, RowHandover):  # saved: the copy is made before any change
-                state.copy()
-            self._activate(key, dirty=state is True)
+            self._activate(key, dirty=self._evicting.pop(key))
             return "present"
         if self._io is not None and self._io.on_disk(key):
             if self._is_stale_on_disk(key, ctx):
@@ -664,15 +655,12 @@ class RollingOccupancyMap:
         ``_eviction_backlog_bound`` chunks, which bounds the memory of chunks on their way
         out.
 
-        Exception-safe at every step: a chunk's cells are handed to the saver first (copies,
-        but the rows of its whole blocks stay in the grid until the saver copies them); the
-        chunk is then marked saved with that handover, and only then are its cells removed
-        (the handover's rows pinned, not freed) and the chunk forgotten. Whatever step an
-        exception interrupts, the chunk is either still tracked (and the next call resumes
-        it: at worst a second snapshot is saved after the first) or gone from memory with
-        its snapshot in the saver.
+        Exception-safe at every step: a chunk's cells are copied and handed to the saver
+        first, the chunk is then marked clean, and only then are its cells removed and the
+        chunk forgotten. Whatever step an exception interrupts, the chunk is either still
+        tracked (and the next call resumes it: at worst the same snapshot is saved twice) or
+        gone from memory with its snapshot in the saver.
         """
-        self._free_released_rows()
         backlog_bound = self._eviction_backlog_bound()
         deadline = time.perf_counter() + budget_s
         taken = 0
@@ -691,25 +679,13 @@ class RollingOccupancyMap:
             del self._evicting[key]
             return
         lo, hi = self._coords.chunk_voxel_bounds(key)
-        grid = self._map.grid
-        if dirty is True and self._io is not None:
-            handover = grid.box_handover(lo, hi)  # the saver copies the rest, then encodes
-            handover.on_release = self._released_rows.append
-            self._io.submit_save(key, ChunkCells.from_handover(handover, lo, hi))
-            self._evicting[key] = dirty = handover  # saved; only the removal is left
+        if dirty and self._io is not None:
+            blocks = self._map.grid.copy_box(lo, hi)  # cells are worked out by the saver
+            self._io.submit_save(key, ChunkCells.from_blocks(blocks, lo, hi))
+            self._evicting[key] = False  # saved; only the removal is left
             self._counters.chunks_saved += 1
-        if isinstance(dirty, RowHandover):  # its rows stay until the saver copied them
-            grid.pin_rows(dirty.rows)
-            dirty.mark_pinned()
-            self._pinned_handovers.append(dirty)
-        grid.remove_box(lo, hi)
+        self._map.grid.remove_box(lo, hi)
         del self._evicting[key]
-
-    def _free_released_rows(self) -> None:
-        """Let new blocks take the rows whose copies the savers made (writer only)."""
-        while self._released_rows:
-            self._map.grid.free_pinned_rows(self._released_rows.popleft())  # lost, not freed twice
-        self._pinned_handovers = [h for h in self._pinned_handovers if h.holds_pinned_rows]
 
     def _idle_step(self) -> IdleStep:
         """One chunk of the transition work a scan left, on the idle thread (docs/threads.md).
@@ -732,7 +708,6 @@ class RollingOccupancyMap:
             if merged:
                 self._counters.idle_chunks_merged += merged
                 return "worked"
-            self._free_released_rows()
             if self._evicting and self._idle_evictions > 0:
                 self._evict_oldest()
                 self._idle_evictions -= 1
@@ -1134,9 +1109,6 @@ class RollingOccupancyMap:
         with self._mapping_call(), self._writing():
             before = self._map.grid.reserved_bytes
             self._drain_evictions(len(self._evicting))
-            for handover in self._pinned_handovers:  # no row may wait for a copy: rows move
-                handover.copy()
-            self._free_released_rows()
             self._map.grid.shrink_to_fit()
             return max(before - self._map.grid.reserved_bytes, 0)
 

@@ -11,16 +11,13 @@ Data layout (one ``VoxelGrid``):
                                     and block index per slot (index -1 = empty slot); keys are
                                     stored inline so a probe touches one cache line. T is a
                                     power of two, load <= 1/2
-* ``meta``          int64  (5,)     [rows in use, existing cells, free rows, first free row,
-                                    pinned rows]
+* ``meta``          int64  (4,)     [rows in use, existing cells, free rows, first free row]
 
 Cell index inside a block: ``(x & 7) | (y & 7) << 3 | (z & 7) << 6`` (Bonxai's leaf index).
 Rows ``0 .. meta[0]-1`` hold a block each or are free. Removing a block frees its row in
 place (nothing moves): the row's coordinate becomes ``(FREE_ROW, next free row or -1, 0)``,
 a stack of free rows that new blocks take first, so a free row never matches a lookup (block
-coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero. A pinned row
-(``pin_rows``) is marked free the same way but is on no stack: its log-odds are still to be
-copied by another thread, and ``free_pinned_rows`` puts it on the stack afterwards.
+coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero.
 
 Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
 Capacity is never grown inside a kernel: long kernels check before each step that the
@@ -47,8 +44,7 @@ META_ROWS = 0
 META_CELLS = 1
 META_FREE_ROWS = 2
 META_FIRST_FREE = 3
-META_PINNED_ROWS = 4
-META_SIZE = 5
+META_SIZE = 4
 FREE_ROW = -(2**31)  # block_coords[row, 0] of a free row
 
 # Indices into the ``counters`` array of ``insert_scan``.
@@ -233,50 +229,6 @@ def compact_rows(
     meta[META_ROWS] -= meta[META_FREE_ROWS]
     meta[META_FREE_ROWS] = 0
     meta[META_FIRST_FREE] = -1
-
-
-@njit(cache=True, nogil=True)
-def pin_rows(
-    table: np.ndarray,
-    block_coords: np.ndarray,
-    mask: np.ndarray,
-    meta: np.ndarray,
-    rows: np.ndarray,
-) -> Int:
-    """Remove the blocks of ``rows`` with their cells but keep their log-odds rows in place.
-
-    The rows are on no free stack until ``free_pinned_rows``; a row pinned already is left
-    as it is (a second call does nothing). Returns the number of cells removed.
-    """
-    removed = 0
-    for j in range(rows.shape[0]):
-        b = rows[j]
-        if block_coords[b, 0] == FREE_ROW:
-            continue
-        slot = _find_slot(
-            table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
-        )
-        _table_remove_slot(table, block_coords, slot)
-        for w in range(MASK_WORDS):
-            removed += _popcount(mask[b, w])
-            mask[b, w] = 0
-        block_coords[b, 0] = FREE_ROW
-        block_coords[b, 1] = -1
-        block_coords[b, 2] = 0
-        meta[META_PINNED_ROWS] += 1
-    meta[META_CELLS] -= removed
-    return removed
-
-
-@njit(cache=True, nogil=True)
-def free_pinned_rows(block_coords: np.ndarray, meta: np.ndarray, rows: np.ndarray) -> None:
-    """Put pinned ``rows`` on the free stack (each once: the caller frees a pin once)."""
-    for j in range(rows.shape[0]):
-        b = rows[j]
-        block_coords[b, 1] = meta[META_FIRST_FREE]
-        meta[META_FIRST_FREE] = b
-        meta[META_FREE_ROWS] += 1
-        meta[META_PINNED_ROWS] -= 1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -1682,7 +1634,6 @@ def copy_blocks(
     out_coords: np.ndarray,
     out_logodds: np.ndarray,
     out_mask: np.ndarray,
-    deferred: np.ndarray,
 ) -> Int:
     """Copy blocks ``order`` (from ``box_blocks_in_file_order``), masks cut to [lo, hi).
 
@@ -1694,16 +1645,12 @@ def copy_blocks(
         out_coords: (B, 3) int32 block coordinates, B = len(order).
         out_logodds: (B, 512) int32.
         out_mask: (B, 8) uint64.
-        deferred: (B,) uint8, or empty to copy every row. Where given, a block that lies
-            wholly inside the box gets a 1 and its log-odds row is left to
-            ``copy_deferred_rows``; the others get a 0 and are copied whole.
 
     Returns:
         The number of cells in the copied masks.
     """
     box = _box(lo, hi)
     cells = 0
-    defer = deferred.shape[0] > 0
     for j in range(order.shape[0]):
         b = order[j]
         for axis in range(3):
@@ -1717,26 +1664,9 @@ def copy_blocks(
             word = mask[b, w] & (plane if w_lo <= w < w_hi else np.uint64(0))
             out_mask[j, w] = word
             cells += _popcount(word)
-        if defer:
-            inside = plane == np.uint64(0xFFFFFFFFFFFFFFFF) and w_lo == 0 and w_hi == MASK_WORDS
-            deferred[j] = inside
-            if inside:
-                continue
         for i in range(LEAF_CELLS):
             out_logodds[j, i] = logodds[b, i]
     return cells
-
-
-@njit(cache=True, nogil=True)
-def copy_deferred_rows(
-    logodds: np.ndarray, order: np.ndarray, deferred: np.ndarray, out_logodds: np.ndarray
-) -> None:
-    """The log-odds rows ``copy_blocks`` left: row ``order[j]`` where ``deferred[j]``."""
-    for j in range(order.shape[0]):
-        if deferred[j]:
-            b = order[j]
-            for i in range(LEAF_CELLS):
-                out_logodds[j, i] = logodds[b, i]
 
 
 @njit(cache=True, nogil=True)

@@ -21,8 +21,6 @@ arrays or the new ones, never a mix of sizes.
 from __future__ import annotations
 
 import contextlib
-import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
 
@@ -37,7 +35,7 @@ from rolling_bonxai.grid._reserve import (
     reserve,
 )
 
-__all__ = ["BLOCK_BYTES", "BoxBlocks", "RowHandover", "VoxelGrid"]
+__all__ = ["BLOCK_BYTES", "BoxBlocks", "VoxelGrid"]
 
 BLOCK_BYTES = 4 * k.LEAF_CELLS + 8 * k.MASK_WORDS * 4 + 2 * (8 + 4) + 12
 """Bytes per allocated block: log-odds, four masks (exists, touched, endpoint, the second
@@ -133,82 +131,6 @@ class BoxBlocks:
         return voxels, values
 
 
-class RowHandover:
-    """Copies of a voxel box's blocks whose log-odds rows another thread copies later.
-
-    What :meth:`VoxelGrid.box_handover` makes for an eviction: the coordinates and masks,
-    and the rows of the blocks the box cuts, are copied at once; the rows of the blocks
-    wholly inside the box stay in the grid, pinned (:meth:`VoxelGrid.pin_rows`) so that no
-    new block takes them, until :meth:`copy` has copied them (on the saver's thread). The
-    grid's writer must change none of those blocks meanwhile (a rolling map's deactivated
-    chunk, which no scan updates); rows never move while pinned.
-
-    ``on_release`` (set by the owner before the pin) receives the rows once they are both
-    copied and pinned, from whichever thread completes the second; the grid's writer then
-    frees them (:meth:`VoxelGrid.free_pinned_rows`).
-
-    Attributes:
-        rows: (P,) int64 grid rows still to copy, the deferred ones of the box's blocks.
-    """
-
-    __slots__ = ("_arrays", "_blocks", "_copied", "_deferred", "_lock", "_order", "_pinned",
-                 "on_release", "rows")  # fmt: skip
-
-    def __init__(
-        self,
-        arrays: _GridArrays,
-        blocks: BoxBlocks,
-        order: NDArray[np.int64],
-        deferred: NDArray[np.uint8],
-    ) -> None:
-        self._arrays = arrays
-        self._blocks = blocks
-        self._order = order
-        self._deferred = deferred
-        self.rows: NDArray[np.int64] = np.ascontiguousarray(order[deferred.astype(bool)])
-        self._lock = threading.Lock()
-        self._copied = not self.rows.shape[0]
-        self._pinned = False
-        self.on_release: Callable[[NDArray[np.int64]], None] | None = None
-
-    @property
-    def cell_count(self) -> int:
-        """Cells of the box."""
-        return self._blocks.cell_count
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the copies, the rows still to copy included."""
-        return self._blocks.nbytes
-
-    def copy(self) -> BoxBlocks:
-        """The block copies, with the pinned rows copied now if no thread did yet."""
-        with self._lock:
-            if not self._copied:
-                k.copy_deferred_rows(
-                    self._arrays.logodds, self._order, self._deferred, self._blocks.logodds
-                )
-                self._copied = True
-                self._release_locked()
-        return self._blocks
-
-    @property
-    def holds_pinned_rows(self) -> bool:
-        """The rows are pinned and not yet handed to ``on_release``."""
-        return self._pinned and self.on_release is not None and bool(self.rows.shape[0])
-
-    def mark_pinned(self) -> None:
-        """The grid's writer pinned :attr:`rows` (idempotent)."""
-        with self._lock:
-            self._pinned = True
-            self._release_locked()
-
-    def _release_locked(self) -> None:
-        if self._copied and self._pinned and self.on_release is not None and self.rows.shape[0]:
-            release, self.on_release = self.on_release, None  # once
-            release(self.rows)
-
-
 def _grouped(voxels: NDArray[np.int32], values: NDArray[np.int32]) -> BoxBlocks:
     """One block row per run of consecutive cells in one block."""
     runs = int(k.count_block_runs(voxels))
@@ -256,23 +178,17 @@ class VoxelGrid:
     @property
     def block_count(self) -> int:
         """Number of allocated 8^3 blocks."""
-        meta = self._meta
-        return int(meta[k.META_ROWS] - meta[k.META_FREE_ROWS] - meta[k.META_PINNED_ROWS])
+        return int(self._meta[k.META_ROWS] - self._meta[k.META_FREE_ROWS])
 
     @property
     def row_count(self) -> int:
-        """Rows in use: one per block, plus the rows of removed blocks, free or pinned."""
+        """Rows in use: one per block, plus the rows of removed blocks that new ones reuse."""
         return int(self._meta[k.META_ROWS])
 
     @property
     def free_row_count(self) -> int:
         """Rows of removed blocks, which the next new blocks take before any new row."""
         return int(self._meta[k.META_FREE_ROWS])
-
-    @property
-    def pinned_row_count(self) -> int:
-        """Rows of removed blocks still to be copied by another thread (``pin_rows``)."""
-        return int(self._meta[k.META_PINNED_ROWS])
 
     @property
     def cell_count(self) -> int:
@@ -372,16 +288,14 @@ class VoxelGrid:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
         Cells are unchanged, but blocks move into the free rows first, so the order of
-        :meth:`cells` changes; not while a row is pinned (:meth:`pin_rows`), which waits
-        for its copy where it is: the arrays then keep every row in use. The next growth
-        starts again from this size. The pages of a reservation past the used rows go back
-        to the system. All-or-nothing, like :meth:`grow` (the moves are one kernel call,
-        before any array is replaced).
+        :meth:`cells` changes. The next growth starts again from this size. The pages of a
+        reservation past the used blocks go back to the system. All-or-nothing, like
+        :meth:`grow` (the moves are one kernel call, before any array is replaced).
         """
-        if self._meta[k.META_FREE_ROWS] and not self._meta[k.META_PINNED_ROWS]:
+        if self._meta[k.META_FREE_ROWS]:
             k.compact_rows(*self.kernel_arrays)
         old = self._storage
-        used = self.row_count
+        used = self.block_count
         shrunk = old
         if max(8, used) < old.arrays.capacity:
             shrunk = _with_capacity(old, max(8, used), used)
@@ -487,20 +401,6 @@ class VoxelGrid:
 
         Their :meth:`BoxBlocks.cells` are ``take_box(lo, hi, remove=False)``'s, in its order.
         """
-        return self._copied_box(lo, hi, defer=False)[1]
-
-    def box_handover(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> RowHandover:
-        """:meth:`copy_box`'s copies, but with the blocks wholly inside the box left in place.
-
-        Their log-odds rows are copied by :meth:`RowHandover.copy` (see there, and
-        :meth:`pin_rows`).
-        """
-        order, blocks, deferred = self._copied_box(lo, hi, defer=True)
-        return RowHandover(self._arrays, blocks, order, deferred)
-
-    def _copied_box(
-        self, lo: NDArray[np.int64], hi: NDArray[np.int64], *, defer: bool
-    ) -> tuple[NDArray[np.int64], BoxBlocks, NDArray[np.uint8]]:
         box_lo = np.asarray(lo, dtype=np.int64)
         box_hi = np.asarray(hi, dtype=np.int64)
         a = self._arrays
@@ -511,33 +411,14 @@ class VoxelGrid:
         coords = np.zeros((count, 3), dtype=np.int32)
         logodds = np.zeros((count, k.LEAF_CELLS), dtype=np.int32)
         mask = np.zeros((count, k.MASK_WORDS), dtype=np.uint64)
-        deferred = np.zeros(count if defer else 0, dtype=np.uint8)
         cells = 0
         if count:
             cells = int(
                 k.copy_blocks(
-                    a.block_coords, a.logodds, a.mask, order, box_lo, box_hi,
-                    coords, logodds, mask, deferred,
+                    a.block_coords, a.logodds, a.mask, order, box_lo, box_hi, coords, logodds, mask
                 )
-            )  # fmt: skip
-        return order, BoxBlocks(coords, logodds, mask, cells), deferred
-
-    def pin_rows(self, rows: NDArray[np.int64]) -> int:
-        """Remove the blocks of ``rows`` (from :meth:`box_handover`) but keep their rows.
-
-        Their cells leave the grid now; the rows are taken by no new block until
-        :meth:`free_pinned_rows`. Pinning rows pinned already does nothing. Returns the
-        number of cells removed.
-        """
-        if not rows.shape[0]:
-            return 0
-        a = self._arrays
-        return int(k.pin_rows(a.table, a.block_coords, a.mask, self._meta, rows))
-
-    def free_pinned_rows(self, rows: NDArray[np.int64]) -> None:
-        """Let new blocks take pinned ``rows`` again (once per :meth:`pin_rows`)."""
-        if rows.shape[0]:
-            k.free_pinned_rows(self._arrays.block_coords, self._meta, rows)
+            )
+        return BoxBlocks(coords, logodds, mask, cells)
 
     def remove_box(self, lo: NDArray[np.int64], hi: NDArray[np.int64]) -> int:
         """Delete the cells in the voxel box [lo, hi) without copying them out.

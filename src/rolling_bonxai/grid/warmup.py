@@ -80,12 +80,6 @@ def warmup() -> None:
     encode_cells(_frozen(in_order[0]), _frozen(in_order[1]), 0.5)  # a snapshot's cells
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)
-    aligned_lo, aligned_hi = np.array([-8, -8, -8]), np.array([8, 8, 8])  # whole blocks
-    handover = occupancy.grid.box_handover(aligned_lo, aligned_hi)  # rows left to the saver
-    occupancy.grid.pin_rows(handover.rows)
-    handover.copy()
-    occupancy.grid.free_pinned_rows(handover.rows)
-    occupancy.set_cells(voxels, values)
     occupancy.grid.remove_box(lo, hi)
     occupancy.grid.shrink_to_fit()  # moves blocks into the rows the removals freed
     ray_voxels((0, 0, 0), (3, 1, 0))

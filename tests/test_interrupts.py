@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -126,6 +126,15 @@ SCENARIOS = {
     "_drain_evictions": (_evict_prefix, _evict_target),
     "_merge_finished_loads": (_load_prefix, _load_target),
 }
+# The functions each target's exceptions are raised in: the target and its steps.
+STEPPED = {
+    "_drain_evictions": ["_drain_evictions", "_evict_oldest"],
+    "_merge_finished_loads": ["_merge_finished_loads"],
+}
+
+
+def _stepped(target: str) -> list[Callable[..., object]]:
+    return [getattr(RollingOccupancyMap, name) for name in STEPPED[target]]
 
 
 def _map(root: Path, target: str) -> RollingOccupancyMap:
@@ -153,8 +162,7 @@ def _run(root: Path, target: str, step: int) -> bool:
         if step < 0:
             action(rm)
         else:
-            function = getattr(RollingOccupancyMap, target)
-            with raise_at_step([function], step) as steps, contextlib.suppress(Injected):
+            with raise_at_step(_stepped(target), step) as steps, contextlib.suppress(Injected):
                 action(rm)
             grid = rm._map.grid
             assert_sound(grid)
@@ -174,13 +182,12 @@ def _run(root: Path, target: str, step: int) -> bool:
 
 def _check_every_step(root: Path, target: str, *, every_round: bool) -> None:
     prefix, action = SCENARIOS[target]
-    function = getattr(RollingOccupancyMap, target)
     with _map(root / "count", target) as rm:
         prefix(rm)
         if every_round:
-            steps = list(range(count_steps([function], lambda: action(rm))))
+            steps = list(range(count_steps(_stepped(target), lambda: action(rm))))
         else:
-            steps = first_steps([function], lambda: action(rm))
+            steps = first_steps(_stepped(target), lambda: action(rm))
     _run(root / "reference", target, -1)
     reference = store_files(root / "reference")
     assert len(steps) > 30 and len(reference) >= 9

@@ -61,6 +61,7 @@ with rolling_bonxai.RollingOccupancyMap(rolling_params(store)) as rm:
     for x in np.arange(0.0, 8.01, 0.8):
         rm.insert_point_cloud(np.zeros((0, 3)), (float(x), 0.05, 0.05))
     saved = rm.flush(timeout_s=60)
+    rm.release_memory()  # moves blocks into the rows the evictions freed
     for x in np.arange(8.0, -0.01, -0.8):
         rm.insert_point_cloud(np.zeros((0, 3)), (float(x), 0.05, 0.05))
     loaded = rm.wait_for_loads(timeout_s=60)

@@ -295,7 +295,7 @@ class VoxelGrid:
         if self._meta[k.META_FREE_ROWS]:
             k.compact_rows(*self.kernel_arrays)
         old = self._storage
-        used = self.block_count
+        used = self.row_count  # the block count, now that no row is free
         shrunk = old
         if max(8, used) < old.arrays.capacity:
             shrunk = _with_capacity(old, max(8, used), used)

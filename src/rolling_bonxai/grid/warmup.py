@@ -81,5 +81,6 @@ def warmup() -> None:
     occupancy.grid.take_box(lo, hi, remove=True)
     occupancy.set_cells(voxels, values)
     occupancy.grid.remove_box(lo, hi)
+    occupancy.grid.remove_box(np.array([-8, -8, -8]), np.array([8, 8, 8]))  # whole blocks
     occupancy.grid.shrink_to_fit()  # moves blocks into the rows the removals freed
     ray_voxels((0, 0, 0), (3, 1, 0))

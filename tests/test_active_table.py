@@ -48,3 +48,27 @@ def test_a_chunk_left_behind_takes_no_more_points(store_root: Path) -> None:
         points = blob((-1.5, 0.0, 0.0))  # chunk -1
         stats = rm.insert_point_cloud(points, INTO_CHUNK_1)
         assert stats.dropped_points == len(points)
+
+
+def test_a_chunk_flushed_clean_is_dirty_again_once_touched(store_root: Path) -> None:
+    """The table keeps each chunk's dirty flag; a flush must clear it there too."""
+    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+        rm.insert_point_cloud(blob((0.0, 0.5, 0.0)), np.zeros(3))
+        assert (0, 0, 0) in rm.dirty_chunks()
+        assert rm.flush()
+        assert rm.dirty_chunks() == []
+        rm.insert_point_cloud(blob((0.0, -0.5, 0.0)), np.zeros(3))
+        assert (0, 0, 0) in rm.dirty_chunks()
+
+
+def test_a_rebuilt_table_takes_the_chunks_flags(store_root: Path) -> None:
+    """A jump past the table's margin rebuilds it from the active chunks and their flags."""
+    far = np.array([40.0, 0.0, 0.0])  # chunk 25: outside the first table
+    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+        rm.insert_point_cloud(blob((40.0, 0.5, 0.0)), far)
+        assert rm.flush()
+        rm.insert_point_cloud(blob((40.0, -0.5, 0.0)), far)  # chunk 25 dirty again
+        rm.insert_point_cloud(np.zeros((0, 3)), np.zeros(3))  # jump back: table rebuilt
+        rm.insert_point_cloud(np.zeros((0, 3)), far)  # and again, chunk 25 loads clean
+        rm.insert_point_cloud(blob((40.0, 0.5, 0.3)), far)
+        assert (25, 0, 0) in rm.dirty_chunks()

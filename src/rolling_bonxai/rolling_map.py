@@ -93,6 +93,9 @@ _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this 
 _EVICTION_SHARE = 0.25  # time for evictions per scan, as a share of the update time
 _IDLE_POLL_S = 0.02  # idle thread: pause between looks at loads still in flight, seconds
 _FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
+# Entries of the update's table of active chunks (any nonzero entry is active to the kernel).
+_TABLE_CLEAN = 1
+_TABLE_DIRTY = 2
 MAX_RESIDENT_CHUNKS = 4096
 """Most chunks ``make_resident`` loads at once."""
 DETERMINISTIC_READ_TIMEOUT_S = 30.0
@@ -316,8 +319,9 @@ class RollingOccupancyMap:
         self._last_integrate_s = 0.0
         self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
         # The active chunks as the update kernel's lookup table: (lowest chunk, table),
-        # kept in step by ``_activate`` and ``_deactivate``, the only ways a key comes or
-        # goes (a dirty flag may flip in place); None: rebuild.
+        # 0 for inactive, else _TABLE_CLEAN or _TABLE_DIRTY as the chunk's dirty flag. Kept
+        # in step by ``_activate`` and ``_deactivate``, the only ways a key comes or goes,
+        # and ``_set_dirty``, the only way its flag flips; None: rebuild.
         self._lut: tuple[NDArray[np.int64], NDArray[np.uint8]] | None = None
         self._counters = _Counters()
         self._closed = False
@@ -533,13 +537,26 @@ class RollingOccupancyMap:
         self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
         result = self._map.last_result
         assert result is not None
-        for key in chunk_filter.dirty_chunks():
-            self._active[key] = True
-            self._cell_free.discard(key)
+        self._mark_touched_dirty(chunk_filter)
         nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
         return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
+
+    def _mark_touched_dirty(self, chunk_filter: ChunkFilter) -> None:
+        """Mark dirty the clean chunks the update touched.
+
+        Only those need a look: the table already knows which touched chunks were dirty,
+        and most of a scan's chunks were written to by the scans before it.
+        """
+        lut_lo, table = chunk_filter.lut_lo, chunk_filter.active
+        newly = np.flatnonzero(chunk_filter.dirty & (table == _TABLE_CLEAN))
+        if not newly.size:
+            return
+        keys = np.stack(np.unravel_index(newly, table.shape), axis=1) + lut_lo
+        for x, y, z in keys.tolist():
+            self._set_dirty((x, y, z), True)
+            self._cell_free.discard((x, y, z))
 
     def _check_reach(
         self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float
@@ -890,7 +907,8 @@ class RollingOccupancyMap:
             active = np.zeros(tuple(int(x) for x in shape), np.uint8)
             if self._active:
                 index = keys - lut_lo
-                active[index[:, 0], index[:, 1], index[:, 2]] = 1
+                flags = np.array(list(self._active.values()), dtype=np.uint8)
+                active[index[:, 0], index[:, 1], index[:, 2]] = _TABLE_CLEAN + flags
             self._lut = (lut_lo, active)
         lut_lo, active = self._lut
         return ChunkFilter(
@@ -903,23 +921,28 @@ class RollingOccupancyMap:
     def _activate(self, key: ChunkKey, dirty: bool) -> None:
         """Add ``key`` to the active chunks, and to the update's lookup table."""
         self._active[key] = dirty
-        self._set_in_table(key, True)
+        self._set_in_table(key, _TABLE_CLEAN + dirty)
 
     def _deactivate(self, key: ChunkKey) -> bool:
         """Take ``key`` out of the active chunks and the lookup table; returns its dirty flag."""
         dirty = self._active.pop(key)
-        self._set_in_table(key, False)
+        self._set_in_table(key, 0)
         return dirty
 
-    def _set_in_table(self, key: ChunkKey, is_active: bool) -> None:
-        """Keep the lookup table in step with a key that became active or left."""
+    def _set_dirty(self, key: ChunkKey, dirty: bool) -> None:
+        """Set the dirty flag of the active chunk ``key``, in the lookup table too."""
+        self._active[key] = dirty
+        self._set_in_table(key, _TABLE_CLEAN + dirty)
+
+    def _set_in_table(self, key: ChunkKey, entry: int) -> None:
+        """Keep the lookup table in step with a key that came, left or changed its flag."""
         if self._lut is None:
             return
         lut_lo, active = self._lut
         i, j, k = key[0] - int(lut_lo[0]), key[1] - int(lut_lo[1]), key[2] - int(lut_lo[2])
         if 0 <= i < active.shape[0] and 0 <= j < active.shape[1] and 0 <= k < active.shape[2]:
-            active[i, j, k] = is_active
-        elif is_active:
+            active[i, j, k] = entry
+        elif entry:
             self._lut = None  # outside the table: build it again at the next update
 
     # ------------------------------------------------------------------ queries
@@ -1158,7 +1181,7 @@ class RollingOccupancyMap:
                 log.error("could not queue the save of chunk %s: %s", key, err)
                 errors[key] = err
                 continue
-            self._active[key] = False
+            self._set_dirty(key, False)
             self._counters.chunks_saved += 1
         return errors
 

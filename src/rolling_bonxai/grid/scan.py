@@ -63,7 +63,8 @@ class ChunkFilter:
     """Restricts an update to the active chunks of a partition into n^3-voxel chunks.
 
     Chunk c (per axis) owns voxels [c*n - offset, (c+1)*n - offset). ``active`` is a dense
-    lookup table of chunks starting at chunk ``lut_lo``; ``dirty`` receives a 1 for every
+    lookup table of chunks starting at chunk ``lut_lo`` (a nonzero entry is active, whatever
+    its value: the caller may keep its own flags there); ``dirty`` receives a 1 for every
     chunk an update touched: one of its endpoint cells changed, or a ray passed one of its
     voxels that is no endpoint of the scan (conservative: a ray through cells already at
     the clamp counts, so a chunk may be saved once more than strictly needed).

@@ -269,6 +269,36 @@ def test_chunk_from_point_is_chunk_from_voxel_of_voxel(
         assert cs.distance_to_boundary(p, c) <= cs.chunk_size / 2 + 1e-9 * cs.chunk_size + 1e-9
 
 
+@settings(max_examples=300, deadline=None)
+@given(config=configs, p=st.tuples(coords_m, coords_m, coords_m), on_face=st.booleans())
+def test_one_point_takes_the_array_rule_bit_for_bit(
+    config: tuple[float, float], p: tuple[float, float, float], on_face: bool
+) -> None:
+    """chunk_key_from_point and distance_to_boundary work on Python floats, not arrays."""
+    cs = ChunkCoordinateSystem(*config)
+    point = np.array(p, dtype=np.float64)
+    if on_face:  # exactly on a face of the chunk below: where a rounding slip would show
+        point[0] = cs.chunk_metric_bounds(cs.chunk_from_point(point))[0][0]
+    chunk = cs.chunk_from_point(point)
+    assert cs.chunk_key_from_point(point) == tuple(int(c) for c in chunk)
+    lo, hi = cs.chunk_metric_bounds(chunk)
+    distances = np.minimum(np.abs(point - lo), np.abs(hi - point))
+    assert cs.distance_to_boundary(point, chunk) == float(distances.min())
+    for axis in range(3):
+        assert cs.distance_to_boundary(point, chunk, axis) == float(distances[axis])
+
+
+def test_one_point_is_refused_as_the_array_rule_refuses() -> None:
+    cs = ChunkCoordinateSystem(0.1, 1.0)
+    for bad, message in (((float("nan"), 0.0, 0.0), "finite"), ((1e12, 0.0, 0.0), "int32")):
+        with pytest.raises(ValueError, match=message):
+            cs.chunk_from_point(bad)
+        with pytest.raises(ValueError, match=message):
+            cs.chunk_key_from_point(bad)
+    with pytest.raises(ValueError, match="shape"):
+        cs.chunk_key_from_point((0.0, 0.0))
+
+
 @settings(max_examples=200, deadline=None)
 @given(config=configs, c=st.tuples(*[st.integers(-10_000, 10_000)] * 3))
 def test_chunk_box_faces_belong_as_half_open(

@@ -401,7 +401,16 @@ class ChunkCoordinateSystem:
         """
         if np.shape(point) != (3,):
             raise ValueError(f"point must have shape (3,), got {np.shape(point)}")
-        return as_chunk_key(self.chunk_from_point(point))
+        # The rule of chunk_from_point on three Python floats: the same float64 products
+        # and floors, without numpy's per-call cost (the transition manager asks per scan).
+        x, y, z = (float(c) for c in np.asarray(point, dtype=np.float64))
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise ValueError("points must be finite (no NaN or inf)")
+        inv, n, offset = self._inv_resolution, self._n, self._offset
+        vx, vy, vz = math.floor(x * inv), math.floor(y * inv), math.floor(z * inv)
+        if min(vx, vy, vz) < _INT32_MIN or max(vx, vy, vz) > _INT32_MAX:
+            raise ValueError("points lie outside the int32 voxel range of this resolution")
+        return ((vx + offset) // n, (vy + offset) // n, (vz + offset) // n)
 
     # -- extents ------------------------------------------------------------------------------
 
@@ -478,10 +487,14 @@ class ChunkCoordinateSystem:
             raise ValueError(f"axis must be None, 0, 1 or 2, got {axis!r}")
         if not self.is_point_in_chunk(point, chunk):
             return -1.0
-        p = np.asarray(point, dtype=np.float64)
-        lo, hi = self.chunk_metric_bounds(chunk)
-        d = np.minimum(np.abs(p - lo), np.abs(hi - p))
-        return float(d[axis]) if axis is not None else float(d.min())
+        p = [float(c) for c in np.asarray(point, dtype=np.float64)]
+        res, n, offset = self._resolution, self._n, self._offset
+        d = []
+        for c, key in zip(p, as_chunk_key(chunk), strict=True):
+            lo = float(key * n - offset) * res  # chunk_metric_bounds, on Python floats
+            hi = float(key * n - offset + n) * res
+            d.append(min(abs(c - lo), abs(hi - c)))
+        return d[axis] if axis is not None else min(d)
 
     # -- neighbour helpers, also reachable from an instance -----------------------------------
 

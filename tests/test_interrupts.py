@@ -34,6 +34,21 @@ def test_sigint_is_held_back_to_the_end_of_the_section(default_sigint: None) -> 
         steps.append("quiet")
 
 
+def test_sigint_in_a_nested_section_waits_for_the_outer_one(default_sigint: None) -> None:
+    steps = []
+    with pytest.raises(KeyboardInterrupt), deferred_sigint():
+        with deferred_sigint():
+            os.kill(os.getpid(), signal.SIGINT)
+        steps.append("after the nested section")  # not raised at the inner one's end
+    assert steps == ["after the nested section"]
+    with pytest.raises(ValueError), deferred_sigint():  # a section that fails ...
+        raise ValueError("body failed")
+    with pytest.raises(KeyboardInterrupt), deferred_sigint():  # ... leaves the next one whole
+        os.kill(os.getpid(), signal.SIGINT)
+        steps.append("held again")
+    assert steps[-1] == "held again"
+
+
 def test_sigint_left_alone_under_a_custom_handler() -> None:
     seen: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))

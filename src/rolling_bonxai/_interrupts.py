@@ -8,8 +8,8 @@ critical section: while it runs, SIGINT only records that it arrived, and the
 
 It acts only where Python's default handler is installed and only on the main thread (the
 only thread that receives signals); an application with its own SIGINT handler (the CLI,
-which only sets a flag) keeps it. Sections nest: an inner one sees the outer one's handler
-and does nothing. The cost is two ``signal.signal`` calls, about a microsecond each.
+which only sets a flag) keeps it. Sections nest: an inner one does nothing. An outer one
+costs three calls into ``signal`` (about 9 us), an inner one about 1 us.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ __all__ = ["deferred_sigint"]
 
 log = logging.getLogger(__name__)
 
+_main_thread_depth = 0  # sections open on the main thread (only it changes this)
+
 
 @contextmanager
 def deferred_sigint() -> Iterator[None]:
@@ -33,10 +35,11 @@ def deferred_sigint() -> Iterator[None]:
     If the body itself raises, that exception propagates and the deferred interrupt is
     raised in its place (chained to it), so a Ctrl-C is never lost.
     """
-    if (
-        threading.current_thread() is not threading.main_thread()
-        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-    ):
+    global _main_thread_depth
+    if threading.current_thread() is not threading.main_thread() or _main_thread_depth:
+        yield  # another thread, or inside a section already
+        return
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
         return
     received: list[int] = []
@@ -46,9 +49,11 @@ def deferred_sigint() -> Iterator[None]:
         received.append(signum)
 
     previous = signal.signal(signal.SIGINT, record)
+    _main_thread_depth += 1
     try:
         yield
     finally:
+        _main_thread_depth -= 1
         signal.signal(signal.SIGINT, previous)
         if received:
             log.info("Ctrl-C held back until the end of a multi-step change; raising it now")

@@ -74,7 +74,7 @@ from rolling_bonxai.config import RollingParams
 from rolling_bonxai.errors import ChunkFormatError, StorageError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
-from rolling_bonxai.grid.scan import as_points, scan_endpoints
+from rolling_bonxai.grid.scan import as_points, scan_endpoints, within_heights
 from rolling_bonxai.storage.base import ChunkStore, is_database_url, open_store
 from rolling_bonxai.types import ChunkKey
 
@@ -587,12 +587,10 @@ class RollingOccupancyMap:
         cloud = as_points(points)
         n_in = int(cloud.shape[0])
         occ = self._params.occupancy
-        if np.isinf(occ.occupancy_min_z) and np.isinf(occ.occupancy_max_z):
+        if math.isinf(occ.occupancy_min_z) and math.isinf(occ.occupancy_max_z):
             return cloud, n_in, 0
-        z = cloud[:, 2]
-        outside = (z < occ.occupancy_min_z) | (z > occ.occupancy_max_z)
-        n_outside = int(np.count_nonzero(outside))
-        return (cloud[~outside] if n_outside else cloud), n_in, n_outside
+        kept, n_outside = within_heights(cloud, occ.occupancy_min_z, occ.occupancy_max_z)
+        return kept, n_in, n_outside
 
     def _context(self, position: NDArray[np.float64]) -> PolicyContext:
         return PolicyContext(

@@ -41,3 +41,25 @@ def test_python_functions_match_compiled_kernels(monkeypatch: pytest.MonkeyPatch
     interpreted = scenario()
     assert interpreted == compiled
     assert len(compiled[0]) > 100
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["jit", "py_func"])
+def test_height_band_keeps_what_the_array_rule_keeps(
+    compiled: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``within_heights``: both bounds inclusive, a NaN height kept (the scan drops it)."""
+    from rolling_bonxai.grid.scan import within_heights
+
+    kernel = _kernels.count_outside_heights
+    monkeypatch.setattr(_kernels, "count_outside_heights", kernel if compiled else kernel.py_func)
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-2.0, 2.0, (500, 3))
+    points[:4, 2] = [-0.5, 0.5, np.nan, 0.5000001]  # on each bound, NaN, just past
+    kept, dropped = within_heights(points, -0.5, 0.5)
+    z = points[:, 2]
+    want = points[~((z < -0.5) | (z > 0.5))]
+    assert np.array_equal(kept, want, equal_nan=True) and dropped == 500 - want.shape[0]
+    assert kept.shape[0] > 100 and dropped > 100 and np.isnan(kept[2, 2])
+    inside = np.ascontiguousarray(kept[~np.isnan(kept[:, 2])])
+    same, none = within_heights(inside, -0.5, 0.5)
+    assert same is inside and none == 0  # nothing dropped: no copy

@@ -1205,6 +1205,17 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[Int, Int, Int, Int, Int, Int]:
 
 
 @njit(cache=True, nogil=True)
+def count_outside_heights(points: np.ndarray, min_z: float, max_z: float) -> Int:
+    """Number of (N, 3) points with z < min_z or z > max_z (a NaN z is neither)."""
+    outside = 0
+    for i in range(points.shape[0]):
+        z = points[i, 2]
+        if z < min_z or z > max_z:
+            outside += 1
+    return outside
+
+
+@njit(cache=True, nogil=True)
 def count_outside_box(voxels: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Int:
     """Number of (K, 3) voxels outside the half-open box [lo, hi)."""
     outside = 0

@@ -111,6 +111,20 @@ def as_points(points: ArrayLike, name: str = "points") -> NDArray[np.float64]:
     return np.ascontiguousarray(array, dtype=np.float64)
 
 
+def within_heights(
+    points: NDArray[np.float64], min_z: float, max_z: float
+) -> tuple[NDArray[np.float64], int]:
+    """The (N, 3) points with min_z <= z <= max_z (NaN z kept), and how many were dropped.
+
+    One pass when none is dropped (the common case): ``points`` itself comes back.
+    """
+    dropped = int(k.count_outside_heights(points, float(min_z), float(max_z)))
+    if not dropped:
+        return points, 0
+    z = points[:, 2]
+    return points[~((z < min_z) | (z > max_z))], dropped
+
+
 def voxels_from_points(points: NDArray[np.float64], inv_resolution: float) -> NDArray[np.int32]:
     """floor(p * (1/resolution)) per axis, in float64 (reproduces the C++ indices, A5).
 

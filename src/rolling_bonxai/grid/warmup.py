@@ -64,6 +64,7 @@ def warmup() -> None:
         fine = OccupancyMap(0.1)
         fine.insert_point_cloud(sphere, (0.0, 0.0, 0.0), 5.0, chunk_filter=new_space_filter)
     occupancy.is_occupied(points)
+    _kernels.count_outside_heights(points, -1.0, 1.0)  # a rolling map's height band
     voxels, values = occupancy.cells()
     for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
         occupancy.set_cells(v, x)

@@ -905,8 +905,9 @@ class RollingOccupancyMap:
             active = np.zeros(tuple(int(x) for x in shape), np.uint8)
             if self._active:
                 index = keys - lut_lo
-                flags = np.array(list(self._active.values()), dtype=np.uint8)
-                active[index[:, 0], index[:, 1], index[:, 2]] = _TABLE_CLEAN + flags
+                dirty = np.array(list(self._active.values()), dtype=bool)
+                entries = np.where(dirty, _TABLE_DIRTY, _TABLE_CLEAN)
+                active[index[:, 0], index[:, 1], index[:, 2]] = entries
             self._lut = (lut_lo, active)
         lut_lo, active = self._lut
         return ChunkFilter(
@@ -918,8 +919,7 @@ class RollingOccupancyMap:
 
     def _activate(self, key: ChunkKey, dirty: bool) -> None:
         """Add ``key`` to the active chunks, and to the update's lookup table."""
-        self._active[key] = dirty
-        self._set_in_table(key, _TABLE_CLEAN + dirty)
+        self._set_dirty(key, dirty)
 
     def _deactivate(self, key: ChunkKey) -> bool:
         """Take ``key`` out of the active chunks and the lookup table; returns its dirty flag."""
@@ -930,7 +930,7 @@ class RollingOccupancyMap:
     def _set_dirty(self, key: ChunkKey, dirty: bool) -> None:
         """Set the dirty flag of the active chunk ``key``, in the lookup table too."""
         self._active[key] = dirty
-        self._set_in_table(key, _TABLE_CLEAN + dirty)
+        self._set_in_table(key, _TABLE_DIRTY if dirty else _TABLE_CLEAN)
 
     def _set_in_table(self, key: ChunkKey, entry: int) -> None:
         """Keep the lookup table in step with a key that came, left or changed its flag."""

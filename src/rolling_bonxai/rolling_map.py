@@ -549,14 +549,9 @@ class RollingOccupancyMap:
         Only those need a look: the table already knows which touched chunks were dirty,
         and most of a scan's chunks were written to by the scans before it.
         """
-        lut_lo, table = chunk_filter.lut_lo, chunk_filter.active
-        newly = np.flatnonzero(chunk_filter.dirty & (table == _TABLE_CLEAN))
-        if not newly.size:
-            return
-        keys = np.stack(np.unravel_index(newly, table.shape), axis=1) + lut_lo
-        for x, y, z in keys.tolist():
-            self._set_dirty((x, y, z), True)
-            self._cell_free.discard((x, y, z))
+        for key in chunk_filter.dirty_chunks(among=chunk_filter.active == _TABLE_CLEAN):
+            self._set_dirty(key, True)
+            self._cell_free.discard(key)
 
     def _check_reach(
         self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float

@@ -79,10 +79,13 @@ class ChunkFilter:
     def __post_init__(self) -> None:
         self.dirty = np.zeros_like(self.active)
 
-    def dirty_chunks(self) -> list[tuple[int, int, int]]:
-        """Chunk keys an update touched."""
-        index = np.unravel_index(np.flatnonzero(self.dirty), self.dirty.shape)
-        keys = np.stack(index, axis=1) + self.lut_lo
+    def dirty_chunks(self, among: NDArray[np.bool_] | None = None) -> list[tuple[int, int, int]]:
+        """Chunk keys an update touched; only those set in ``among`` (bool, ``active``'s shape)."""
+        touched = self.dirty if among is None else self.dirty & among
+        flat = np.flatnonzero(touched)
+        if not flat.size:
+            return []
+        keys = np.stack(np.unravel_index(flat, touched.shape), axis=1) + self.lut_lo
         return [(int(x), int(y), int(z)) for x, y, z in keys.tolist()]
 
 

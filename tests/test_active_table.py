@@ -20,7 +20,8 @@ INTO_CHUNK_1 = np.array([2.0, 0.0, 0.0])  # 1.2 m past the face at 0.8 m: the wi
 def blob(centre: tuple[float, float, float], n: int = 50) -> np.ndarray:
     """(n, 3) points within 0.2 m of ``centre``."""
     rng = np.random.default_rng(0)
-    return np.asarray(centre) + rng.uniform(-0.2, 0.2, (n, 3))
+    points: np.ndarray = np.asarray(centre, dtype=np.float64) + rng.uniform(-0.2, 0.2, (n, 3))
+    return points
 
 
 def test_a_chunk_loaded_after_a_move_takes_points_at_once(store_root: Path) -> None:

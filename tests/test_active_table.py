@@ -62,6 +62,15 @@ def test_a_chunk_flushed_clean_is_dirty_again_once_touched(store_root: Path) -> 
         assert (0, 0, 0) in rm.dirty_chunks()
 
 
+def test_touched_marks_do_not_outlive_their_scan(store_root: Path) -> None:
+    """The table is kept from scan to scan: a scan that touches nothing dirties nothing."""
+    with RollingOccupancyMap(rolling_params(store_root), deterministic=True) as rm:
+        rm.insert_point_cloud(blob((0.0, 0.5, 0.0)), np.zeros(3))
+        assert rm.flush()
+        rm.insert_point_cloud(np.zeros((0, 3)), np.zeros(3))
+        assert rm.dirty_chunks() == []
+
+
 def test_a_rebuilt_table_takes_the_chunks_flags(store_root: Path) -> None:
     """A jump past the table's margin rebuilds it from the active chunks and their flags."""
     far = np.array([40.0, 0.0, 0.0])  # chunk 25: outside the first table

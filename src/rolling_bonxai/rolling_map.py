@@ -318,11 +318,12 @@ class RollingOccupancyMap:
         self._refreshing: set[ChunkKey] = set()  # clean chunks reloaded for others' saves
         self._last_integrate_s = 0.0
         self._recent_integrate_s: deque[float] = deque(maxlen=_TYPICAL_UPDATES)
-        # The active chunks as the update kernel's lookup table: (lowest chunk, table),
+        # The active chunks as the update kernel's lookup table, kept from scan to scan:
         # 0 for inactive, else _TABLE_CLEAN or _TABLE_DIRTY as the chunk's dirty flag. Kept
-        # in step by ``_activate`` and ``_deactivate``, the only ways a key comes or goes,
-        # and ``_set_dirty``, the only way its flag flips; None: rebuild.
-        self._lut: tuple[NDArray[np.int64], NDArray[np.uint8]] | None = None
+        # in step by ``_activate`` and ``_deactivate``, the only ways a key comes or goes;
+        # a flag flips in ``_set_dirty`` or, clean to dirty, in ``_mark_touched_dirty``
+        # (with the dict). None: rebuild.
+        self._table: ChunkFilter | None = None
         self._counters = _Counters()
         self._closed = False
         self._lock = ReadWriteLock()  # writers: the grid-changing steps; readers: queries
@@ -549,8 +550,8 @@ class RollingOccupancyMap:
         Only those need a look: the table already knows which touched chunks were dirty,
         and most of a scan's chunks were written to by the scans before it.
         """
-        for key in chunk_filter.dirty_chunks(among=chunk_filter.active == _TABLE_CLEAN):
-            self._set_dirty(key, True)
+        for key in chunk_filter.take_touched(_TABLE_CLEAN, _TABLE_DIRTY):  # table set too
+            self._active[key] = True
             self._cell_free.discard(key)
 
     def _check_reach(
@@ -885,13 +886,14 @@ class RollingOccupancyMap:
         return 1
 
     def _chunk_filter(self) -> ChunkFilter:
-        """The active chunks as the update kernel's lookup table.
+        """The active chunks as the update kernel's lookup table, kept from scan to scan.
 
         Built with a margin of the policy's radius plus one around the active chunks, so the
         window can move that far before the table must be built again; in between, keys
-        that come or go only set or clear their entry (``_activate``, ``_deactivate``).
+        that come or go only set or clear their entry (``_activate``, ``_deactivate``), and
+        each update's touched marks are cleared by ``_mark_touched_dirty``.
         """
-        if self._lut is None:
+        if self._table is None:
             keys = np.array(list(self._active) or [self.current_chunk], dtype=np.int64)
             keys = keys.reshape(-1, 3)
             margin = self._policy.radius + 1
@@ -903,14 +905,13 @@ class RollingOccupancyMap:
                 dirty = np.array(list(self._active.values()), dtype=bool)
                 entries = np.where(dirty, _TABLE_DIRTY, _TABLE_CLEAN)
                 active[index[:, 0], index[:, 1], index[:, 2]] = entries
-            self._lut = (lut_lo, active)
-        lut_lo, active = self._lut
-        return ChunkFilter(
-            voxels_per_chunk=self._coords.voxels_per_chunk,
-            offset=self._coords.voxel_offset,
-            lut_lo=lut_lo,
-            active=active,
-        )
+            self._table = ChunkFilter(
+                voxels_per_chunk=self._coords.voxels_per_chunk,
+                offset=self._coords.voxel_offset,
+                lut_lo=lut_lo,
+                active=active,
+            )
+        return self._table
 
     def _activate(self, key: ChunkKey, dirty: bool) -> None:
         """Add ``key`` to the active chunks, and to the update's lookup table."""
@@ -929,14 +930,14 @@ class RollingOccupancyMap:
 
     def _set_in_table(self, key: ChunkKey, entry: int) -> None:
         """Keep the lookup table in step with a key that came, left or changed its flag."""
-        if self._lut is None:
+        if self._table is None:
             return
-        lut_lo, active = self._lut
+        lut_lo, active = self._table.lut_lo, self._table.active
         i, j, k = key[0] - int(lut_lo[0]), key[1] - int(lut_lo[1]), key[2] - int(lut_lo[2])
         if 0 <= i < active.shape[0] and 0 <= j < active.shape[1] and 0 <= k < active.shape[2]:
             active[i, j, k] = entry
         elif entry:
-            self._lut = None  # outside the table: build it again at the next update
+            self._table = None  # outside the table: build it again at the next update
 
     # ------------------------------------------------------------------ queries
     # Every query holds the map lock for reading: safe from any thread while one inserts.

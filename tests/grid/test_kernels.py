@@ -63,3 +63,26 @@ def test_height_band_keeps_what_the_array_rule_keeps(
     inside = np.ascontiguousarray(kept[~np.isnan(kept[:, 2])])
     same, none = within_heights(inside, -0.5, 0.5)
     assert same is inside and none == 0  # nothing dropped: no copy
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_take_touched_claims_the_clean_touched_chunks(
+    monkeypatch: pytest.MonkeyPatch, compiled: bool
+) -> None:
+    """Touched and clean (1) become dirty (2) and come back as keys; every mark is cleared."""
+    from rolling_bonxai.grid.scan import ChunkFilter
+
+    kernel = _kernels.take_touched
+    monkeypatch.setattr(_kernels, "take_touched", kernel if compiled else kernel.py_func)
+    rng = np.random.default_rng(5)
+    lut_lo = np.array([-1, 2, -3], dtype=np.int64)
+    active = rng.integers(0, 3, (3, 4, 5)).astype(np.uint8)  # 0 inactive, 1 clean, 2 dirty
+    before = active.copy()
+    chunk_filter = ChunkFilter(8, 4, lut_lo, active)
+    chunk_filter.dirty[...] = rng.integers(0, 2, active.shape)
+    claimed = (chunk_filter.dirty == 1) & (before == 1)
+    want = [tuple(int(c) for c in index + lut_lo) for index in np.argwhere(claimed)]
+    assert len(want) > 3 and np.any(chunk_filter.dirty & (before == 2))
+    assert chunk_filter.take_touched(1, 2) == want
+    assert np.array_equal(active, np.where(claimed, 2, before))
+    assert not chunk_filter.dirty.any() and chunk_filter.dirty_chunks() == []

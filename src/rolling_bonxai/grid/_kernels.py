@@ -1216,6 +1216,39 @@ def count_outside_heights(points: np.ndarray, min_z: float, max_z: float) -> Int
 
 
 @njit(cache=True, nogil=True)
+def take_touched(
+    active: np.ndarray, touched: np.ndarray, lut_lo: np.ndarray, clean: Int, dirty: Int
+) -> np.ndarray:
+    """Chunks an update touched whose ``active`` entry is ``clean``; clears ``touched``.
+
+    Args:
+        active: (X, Y, Z) uint8 table of chunks from chunk ``lut_lo``; the entries returned
+            are set to ``dirty``.
+        touched: (X, Y, Z) uint8, nonzero where the update touched a chunk; all zero after.
+
+    Returns:
+        (K, 3) int64 chunk keys, in the table's C order.
+    """
+    keys = np.zeros((0, 3), dtype=np.int64)
+    count = 0
+    for i in range(active.shape[0]):
+        for j in range(active.shape[1]):
+            for m in range(active.shape[2]):
+                if touched[i, j, m] and active[i, j, m] == clean:
+                    if count == keys.shape[0]:
+                        grown = np.zeros((2 * count + 8, 3), dtype=np.int64)
+                        grown[:count] = keys[:count]
+                        keys = grown
+                    active[i, j, m] = dirty
+                    keys[count, 0] = i + lut_lo[0]
+                    keys[count, 1] = j + lut_lo[1]
+                    keys[count, 2] = m + lut_lo[2]
+                    count += 1
+                touched[i, j, m] = 0
+    return keys[:count]
+
+
+@njit(cache=True, nogil=True)
 def count_outside_box(voxels: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Int:
     """Number of (K, 3) voxels outside the half-open box [lo, hi)."""
     outside = 0

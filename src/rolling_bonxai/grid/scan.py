@@ -67,7 +67,8 @@ class ChunkFilter:
     its value: the caller may keep its own flags there); ``dirty`` receives a 1 for every
     chunk an update touched: one of its endpoint cells changed, or a ray passed one of its
     voxels that is no endpoint of the scan (conservative: a ray through cells already at
-    the clamp counts, so a chunk may be saved once more than strictly needed).
+    the clamp counts, so a chunk may be saved once more than strictly needed). The marks
+    add up over updates until :meth:`take_touched` clears them.
     """
 
     voxels_per_chunk: int
@@ -79,14 +80,22 @@ class ChunkFilter:
     def __post_init__(self) -> None:
         self.dirty = np.zeros_like(self.active)
 
-    def dirty_chunks(self, among: NDArray[np.bool_] | None = None) -> list[tuple[int, int, int]]:
-        """Chunk keys an update touched; only those set in ``among`` (bool, ``active``'s shape)."""
-        touched = self.dirty if among is None else self.dirty & among
-        flat = np.flatnonzero(touched)
+    def dirty_chunks(self) -> list[tuple[int, int, int]]:
+        """Chunk keys the updates since the last :meth:`take_touched` touched."""
+        flat = np.flatnonzero(self.dirty)
         if not flat.size:
             return []
-        keys = np.stack(np.unravel_index(flat, touched.shape), axis=1) + self.lut_lo
+        keys = np.stack(np.unravel_index(flat, self.dirty.shape), axis=1) + self.lut_lo
         return [(int(x), int(y), int(z)) for x, y, z in keys.tolist()]
+
+    def take_touched(self, clean: int, dirty: int) -> list[tuple[int, int, int]]:
+        """Keys of the touched chunks whose ``active`` entry is ``clean``, set to ``dirty``.
+
+        Clears the touched marks, so the filter can serve the next update. One kernel pass
+        over the table: the per-scan bookkeeping of a rolling map.
+        """
+        keys = k.take_touched(self.active, self.dirty, self.lut_lo, clean, dirty)
+        return [(x, y, z) for x, y, z in keys.tolist()]
 
 
 @dataclass(frozen=True, slots=True)

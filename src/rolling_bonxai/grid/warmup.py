@@ -46,6 +46,7 @@ def warmup() -> None:
         active=np.ones((3, 3, 3), dtype=np.uint8),
     )
     occupancy.insert_point_cloud(points, (0.0, 0.0, 0.0), 5.0, chunk_filter=chunk_filter)
+    chunk_filter.take_touched(1, 2)  # a rolling map's bookkeeping after each update
     # A cloud large enough for the two-thread ray marking, twice (new blocks, then warm).
     many = np.random.default_rng(0).uniform(-4.0, 4.0, (_PARALLEL_MIN_RAYS, 3))
     for _ in range(2):

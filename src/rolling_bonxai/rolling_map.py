@@ -574,7 +574,8 @@ class RollingOccupancyMap:
             raise ValueError(
                 f"max_range must be a positive finite number of metres, got {range_m!r}"
             )
-        reach = (float(np.max(np.abs(sensor))) + range_f) / self._map.resolution
+        x, y, z = sensor.tolist()  # finite (``_check_origin``): Python floats are cheaper
+        reach = (max(abs(x), abs(y), abs(z)) + range_f) / self._map.resolution
         if reach >= _INT32_VOXEL_REACH:
             scan_endpoints(cloud, sensor, range_f, 1.0 / self._map.resolution)
 

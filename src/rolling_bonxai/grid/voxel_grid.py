@@ -408,9 +408,9 @@ class VoxelGrid:
         if self.block_count and np.all(box_hi > box_lo):
             order = k.box_blocks_in_file_order(a.table, a.block_coords, self._meta, box_lo, box_hi)
         count = order.shape[0]
-        coords = np.zeros((count, 3), dtype=np.int32)
-        logodds = np.zeros((count, k.LEAF_CELLS), dtype=np.int32)
-        mask = np.zeros((count, k.MASK_WORDS), dtype=np.uint64)
+        coords = _to_be_overwritten((count, 3), np.int32)  # copy_blocks writes every element
+        logodds = _to_be_overwritten((count, k.LEAF_CELLS), np.int32)
+        mask = _to_be_overwritten((count, k.MASK_WORDS), np.uint64)
         cells = 0
         if count:
             cells = int(
@@ -433,6 +433,14 @@ class VoxelGrid:
         if not self.block_count or not np.all(box_hi > box_lo):
             return 0
         return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
+
+
+def _to_be_overwritten(shape: tuple[int, int], dtype: type[_Scalar]) -> NDArray[_Scalar]:
+    """An array whose every element the caller writes before use.
+
+    Not zeroed: on an eviction, zeroing the copies' memory costs a fifth of the copy.
+    """
+    return np.empty(shape, dtype=dtype)  # noqa: TID251 (a test checks that all is written)
 
 
 def _blocks_spanned(voxels: NDArray[np.int32]) -> int:

@@ -1132,28 +1132,29 @@ def _mark_cut_block(
     lut_lo: np.ndarray,
     dirty: np.ndarray,
 ) -> None:
-    """``mark_ray_chunks`` for block ``b`` (lowest voxel x0, y0, z0) that chunk edges cut."""
-    full = np.zeros(MASK_WORDS, dtype=np.uint64)
-    for w in range(MASK_WORDS):
-        full[w] = _ray_marks(b, w, first, second, touched, endpoint_mask, shadow)
+    """``mark_ray_chunks`` for block ``b`` (lowest voxel x0, y0, z0) that chunk edges cut.
+
+    A part whose chunk is dirty already is not read.
+    """
     xa = x0
     while xa < x0 + 8:
         xb = _segment_end(xa, x0 + 8, chunk_n, chunk_offset)
+        i = (xa + chunk_offset) // chunk_n - lut_lo[0]
         ya = y0
         while ya < y0 + 8:
             yb = _segment_end(ya, y0 + 8, chunk_n, chunk_offset)
+            j = (ya + chunk_offset) // chunk_n - lut_lo[1]
             plane = _plane_bits(xa - x0, xb - x0, ya - y0, yb - y0)
             za = z0
             while za < z0 + 8:
                 zb = _segment_end(za, z0 + 8, chunk_n, chunk_offset)
-                for w in range(za - z0, zb - z0):  # word w holds the cells with z = w
-                    if full[w] & plane:
-                        dirty[
-                            (xa + chunk_offset) // chunk_n - lut_lo[0],
-                            (ya + chunk_offset) // chunk_n - lut_lo[1],
-                            (za + chunk_offset) // chunk_n - lut_lo[2],
-                        ] = 1
-                        break
+                m = (za + chunk_offset) // chunk_n - lut_lo[2]
+                if not dirty[i, j, m]:
+                    for w in range(za - z0, zb - z0):  # word w holds the cells with z = w
+                        marks = _ray_marks(b, w, first, second, touched, endpoint_mask, shadow)
+                        if marks & plane:
+                            dirty[i, j, m] = 1
+                            break
                 za = zb
             ya = yb
         xa = xb

@@ -1218,13 +1218,17 @@ def count_outside_heights(points: np.ndarray, min_z: float, max_z: float) -> Int
 
 @njit(cache=True, nogil=True)
 def take_touched(
-    active: np.ndarray, touched: np.ndarray, lut_lo: np.ndarray, clean: Int, dirty: Int
+    active: np.ndarray,
+    touched: np.ndarray,
+    lut_lo: np.ndarray,
+    clean_entry: Int,
+    dirty_entry: Int,
 ) -> np.ndarray:
-    """Chunks an update touched whose ``active`` entry is ``clean``; clears ``touched``.
+    """Chunks an update touched whose ``active`` entry is ``clean_entry``; clears ``touched``.
 
     Args:
         active: (X, Y, Z) uint8 table of chunks from chunk ``lut_lo``; the entries returned
-            are set to ``dirty``.
+            are set to ``dirty_entry``.
         touched: (X, Y, Z) uint8, nonzero where the update touched a chunk; all zero after.
 
     Returns:
@@ -1235,12 +1239,12 @@ def take_touched(
     for i in range(active.shape[0]):
         for j in range(active.shape[1]):
             for m in range(active.shape[2]):
-                if touched[i, j, m] and active[i, j, m] == clean:
+                if touched[i, j, m] and active[i, j, m] == clean_entry:
                     if count == keys.shape[0]:
                         grown = np.zeros((2 * count + 8, 3), dtype=np.int64)
                         grown[:count] = keys[:count]
                         keys = grown
-                    active[i, j, m] = dirty
+                    active[i, j, m] = dirty_entry
                     keys[count, 0] = i + lut_lo[0]
                     keys[count, 1] = j + lut_lo[1]
                     keys[count, 2] = m + lut_lo[2]

@@ -88,13 +88,14 @@ class ChunkFilter:
         keys = np.stack(np.unravel_index(flat, self.dirty.shape), axis=1) + self.lut_lo
         return [(int(x), int(y), int(z)) for x, y, z in keys.tolist()]
 
-    def take_touched(self, clean: int, dirty: int) -> list[tuple[int, int, int]]:
-        """Keys of the touched chunks whose ``active`` entry is ``clean``, set to ``dirty``.
+    def take_touched(self, clean_entry: int, dirty_entry: int) -> list[tuple[int, int, int]]:
+        """Keys of the touched chunks whose ``active`` entry was ``clean_entry``.
 
-        Clears the touched marks, so the filter can serve the next update. One kernel pass
-        over the table: the per-scan bookkeeping of a rolling map.
+        Those entries become ``dirty_entry``, and the touched marks (``dirty``) are cleared,
+        so the filter can serve the next update. One kernel pass over the table: the
+        per-scan bookkeeping of a rolling map.
         """
-        keys = k.take_touched(self.active, self.dirty, self.lut_lo, clean, dirty)
+        keys = k.take_touched(self.active, self.dirty, self.lut_lo, clean_entry, dirty_entry)
         return [(x, y, z) for x, y, z in keys.tolist()]
 
 

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -254,7 +255,11 @@ def main(argv: list[str] | None = None) -> int:
     warmup_s = time.perf_counter() - t0
     import octomap  # noqa: F401  (fail early with a clear ImportError)
 
-    builders = {"a": lidar_workload, "b": depth_workload, "c": lambda: avia_workload(n_scans)}
+    builders: dict[str, Callable[[], Workload]] = {
+        "a": lidar_workload,
+        "b": depth_workload,
+        "c": lambda: avia_workload(n_scans),
+    }
     workloads: list[Workload] = []
     skipped: list[str] = []
     for key in args.workloads.split(","):

@@ -77,7 +77,8 @@ def _cells(root: Path) -> Cells:
         for key in sorted(store.keys()):
             d = decode_cells(store.read(key, 0))
             out[key] = {
-                tuple(map(int, v)): int(x) for v, x in zip(d.voxels, d.logodds, strict=True)
+                (int(v[0]), int(v[1]), int(v[2])): int(x)
+                for v, x in zip(d.voxels, d.logodds, strict=True)
             }
     return out
 

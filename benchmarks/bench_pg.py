@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from benchmarks._common import machine_info
+from _common import machine_info
 
 from rolling_bonxai.config import RollingParams, dump_params
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_cells

@@ -120,8 +120,8 @@ def main() -> int:
                     api_cpu.append(cpu)
             finally:
                 shutil.rmtree(root, ignore_errors=True)
-            wall, cpu = (replay_s, replay_cpu) if side == "replay" else (api_s, api_cpu)
-            print(f"run {run} {side}: {wall[-1]:.2f} s wall, {cpu[-1]:.2f} s CPU")
+            walls, cpus = (replay_s, replay_cpu) if side == "replay" else (api_s, api_cpu)
+            print(f"run {run} {side}: {walls[-1]:.2f} s wall, {cpus[-1]:.2f} s CPU")
     replay_med = statistics.median(replay_s)
     api_med = statistics.median(api_s)
     result = {

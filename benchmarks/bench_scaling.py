@@ -40,8 +40,11 @@ def street_cloud(cols: int) -> tuple[np.ndarray, np.ndarray]:
     return points, pose[:3, 3].copy()
 
 
-def one_case(points: np.ndarray, origin: np.ndarray, resolution: float, runs: int) -> dict:
+def one_case(
+    points: np.ndarray, origin: np.ndarray, resolution: float, runs: int
+) -> dict[str, float]:
     out: dict[str, float] = {}
+    default_threads = numba.get_num_threads()
     for threads in (1, 2):
         numba.set_num_threads(threads)
         cold, warm = [], []
@@ -61,7 +64,7 @@ def one_case(points: np.ndarray, origin: np.ndarray, resolution: float, runs: in
             del m
         out[f"cold_ms_{threads}t"] = 1e3 * statistics.median(cold)
         out[f"warm_ms_{threads}t"] = 1e3 * statistics.median(warm)
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(default_threads)
     return out
 
 
@@ -93,7 +96,7 @@ def main() -> None:
     print("load after:", os.getloadavg()[0])
 
 
-def _row(label: str, r: dict) -> str:
+def _row(label: str, r: dict[str, float]) -> str:
     per_voxel = 1e6 * r["warm_ms_2t"] / max(r["ray_voxels"], 1)
     return (
         f"| {label} | {r['ray_voxels']:,.0f} | {r['blocks']:,.0f} | {r['cold_ms_1t']:.1f} | "

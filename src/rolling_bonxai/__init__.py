@@ -38,6 +38,7 @@ from rolling_bonxai.errors import (  # noqa: E402
     StorageError,
     StoreLockedError,
     StoreMismatchError,
+    UnsavedChunksError,
 )
 from rolling_bonxai.grid import (  # noqa: E402
     OccupancyMap,
@@ -82,6 +83,7 @@ __all__ = [
     "TemporalNeighborhoodPolicy",
     "TransitionManager",
     "TransitionState",
+    "UnsavedChunksError",
     "UpdateStats",
     "dump_params",
     "load_params",

@@ -81,7 +81,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rolling_bonxai._interrupts import deferred_sigint
 from rolling_bonxai.chunks.coordinates import ChunkCoordinateSystem, as_chunk_key
-from rolling_bonxai.errors import ChunkFormatError, StorageError
+from rolling_bonxai.errors import ChunkFormatError, StorageError, UnsavedChunksError
 from rolling_bonxai.grid import _kernels
 from rolling_bonxai.grid.bonxai_format import decode_cells, encode_blocks, encode_cells
 from rolling_bonxai.grid.voxel_grid import BoxBlocks
@@ -376,19 +376,6 @@ class IOStats:
     save_backlog_bytes: int = 0
     peak_save_backlog_bytes: int = 0
     urgent_saves: int = 0
-
-
-class UnsavedChunksError(StorageError):
-    """Raised by :meth:`ChunkIO.close` when some chunks could not be written.
-
-    Attributes:
-        keys: The chunk keys whose data is still only in memory (see
-            :meth:`ChunkIO.snapshot`).
-    """
-
-    def __init__(self, message: str, keys: frozenset[ChunkKey]) -> None:
-        super().__init__(message)
-        self.keys = keys
 
 
 # ---------------------------------------------------------------------------------------------

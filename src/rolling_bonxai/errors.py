@@ -6,6 +6,11 @@ arguments to a function raise the built-in ``ValueError`` instead.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rolling_bonxai.types import ChunkKey
+
 __all__ = [
     "BagError",
     "BagReadError",
@@ -18,6 +23,7 @@ __all__ = [
     "StorageError",
     "StoreLockedError",
     "StoreMismatchError",
+    "UnsavedChunksError",
     "ViewerError",
 ]
 
@@ -32,6 +38,18 @@ class ConfigError(RollingBonxaiError):
 
 class StorageError(RollingBonxaiError):
     """The chunk store could not read or write (permissions, full disk, missing folder)."""
+
+
+class UnsavedChunksError(StorageError):
+    """Chunks whose data is still only in memory: ``ChunkIO.close`` could not write them.
+
+    Attributes:
+        keys: Their chunk keys (see ``ChunkIO.snapshot``).
+    """
+
+    def __init__(self, message: str, keys: frozenset[ChunkKey]) -> None:
+        super().__init__(message)
+        self.keys = keys
 
 
 class ChunkFormatError(StorageError):

@@ -56,7 +56,6 @@ from rolling_bonxai.chunk_io import (
     ChunkIO,
     IOStats,
     LoadResult,
-    UnsavedChunksError,
 )
 from rolling_bonxai.chunks import (
     ChunkCoordinateSystem,
@@ -71,7 +70,7 @@ from rolling_bonxai.chunks import (
     wanted_chunks,
 )
 from rolling_bonxai.config import RollingParams
-from rolling_bonxai.errors import ChunkFormatError, StorageError
+from rolling_bonxai.errors import ChunkFormatError, StorageError, UnsavedChunksError
 from rolling_bonxai.grid import ChunkFilter, OccupancyMap, OccupancyOptions, OccupancyStats
 from rolling_bonxai.grid.occupancy import summarize_cells
 from rolling_bonxai.grid.scan import as_points, scan_endpoints, within_heights
@@ -1211,7 +1210,7 @@ class RollingOccupancyMap:
         """Write the chunks a failed :meth:`close` kept in memory into a local folder store.
 
         For a database that went away: after ``close()`` raised
-        :class:`~rolling_bonxai.chunk_io.UnsavedChunksError`, this writes those chunks to
+        :class:`~rolling_bonxai.errors.UnsavedChunksError`, this writes those chunks to
         ``folder`` (a :class:`~rolling_bonxai.storage.filesystem.FileChunkStore` with this
         map's geometry); ``rolling-bonxai store copy FOLDER URL --replace`` puts them into the
         database once it is back.

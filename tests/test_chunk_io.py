@@ -432,6 +432,27 @@ def test_quick_saves_of_one_key_end_with_newest(make_io: Callable[..., ChunkIO])
         assert_same(file_cells(fresh, key), cells)
 
 
+def test_on_disk_many_answers_for_each_key_as_on_disk(make_io: Callable[..., ChunkIO]) -> None:
+    """A file, a file on its way to the quarantine, a save still queued, nothing at all."""
+    rng = np.random.default_rng(8)
+    io = make_io(num_save_threads=1)
+    store = _file_store(io)
+    saved, aside, queued, unknown = (0, 0, 0), (0, 1, 0), (1, 0, 0), (5, 5, 5)
+    for key in (saved, aside):
+        io.submit_save(key, random_cells(rng, key, 20))
+    assert io.flush(timeout_s=WAIT_S)
+    with store._locked(queued), store._locked(aside):  # the saver waits: both stay queued
+        io.submit_save(queued, random_cells(rng, queued, 20))
+        io.set_aside(aside, "stale")
+        keys = [unknown, saved, aside, queued, saved]
+        assert io.on_disk_many(keys) == [False, True, False, True, True]
+        assert io.on_disk_many(keys) == [io.on_disk(key) for key in keys]
+    assert io.on_disk_many([]) == []
+    with pytest.raises(ValueError, match="three integers"):
+        io.on_disk_many([saved, (1, 2)])  # type: ignore[list-item]
+    assert io.flush(timeout_s=WAIT_S)
+
+
 def test_set_aside_is_ordered_with_saves(make_io: Callable[..., ChunkIO]) -> None:
     rng = np.random.default_rng(6)
     io = make_io(num_save_threads=2)

@@ -541,12 +541,24 @@ class ChunkIO:
         False while a set-aside of the key is the last operation queued for it. O(1), no
         filesystem access.
         """
-        key = as_chunk_key(key)
+        return self.on_disk_many([key])[0]
+
+    def on_disk_many(self, keys: Iterable[ChunkKey]) -> list[bool]:
+        """``on_disk`` of each key, in order (one lock for all)."""
+        checked = [as_chunk_key(key) for key in keys]
         with self._lock:
-            state = self._keys.get(key)
-            if state is not None and state.ops:
-                return isinstance(state.ops[-1], _SaveOp)
-        return self._store.contains(key)
+            queued = [self._queued_on_disk_locked(key) for key in checked]
+        return [
+            self._store.contains(key) if answer is None else answer
+            for key, answer in zip(checked, queued, strict=True)
+        ]
+
+    def _queued_on_disk_locked(self, key: ChunkKey) -> bool | None:
+        """``on_disk`` as the key's queued operations decide it; None if none is queued."""
+        state = self._keys.get(key)
+        if state is not None and state.ops:
+            return isinstance(state.ops[-1], _SaveOp)
+        return None
 
     def snapshot(self, key: ChunkKey) -> ChunkCells | None:
         """The newest snapshot of ``key`` held in memory (save pending or failed), else None."""

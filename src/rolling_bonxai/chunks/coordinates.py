@@ -80,7 +80,13 @@ def as_chunk_key(chunk: ArrayLike) -> ChunkKey:
     Raises:
         ValueError: if ``chunk`` is not three integers.
     """
-    if isinstance(chunk, tuple) and len(chunk) == 3 and all(type(v) is int for v in chunk):
+    if (
+        isinstance(chunk, tuple)
+        and len(chunk) == 3
+        and type(chunk[0]) is int
+        and type(chunk[1]) is int
+        and type(chunk[2]) is int
+    ):
         return chunk  # the common case, without a numpy round trip
     arr = np.asarray(chunk)
     if arr.shape != (3,) or arr.dtype.kind not in "iu":

@@ -60,12 +60,16 @@ from rolling_bonxai.chunk_io import (
 from rolling_bonxai.chunks import (
     ChunkCoordinateSystem,
     ChunkTimestamp,
+    CubeWanted,
     LoadingPolicy,
+    NeighborhoodPolicy,
     PlanarNeighborhoodPolicy,
     PolicyContext,
     TransitionManager,
     TransitionState,
+    cube_window_change,
     make_policy,
+    neighbourhood_window,
     prepare_window,
     wanted_chunks,
 )
@@ -305,7 +309,7 @@ class RollingOccupancyMap:
             )
         self._metadata = _StoreMetadata(self._store)
         self._active: dict[ChunkKey, bool] = {}  # chunk in memory -> dirty
-        self._wanted: set[ChunkKey] = set()
+        self._wanted: set[ChunkKey] | CubeWanted = set()
         self._pinned: set[ChunkKey] = set()  # made resident on request, beyond the policy
         self._pending: set[ChunkKey] = set()
         self._evicting: dict[ChunkKey, bool] = {}  # deactivated, cells still in the grid
@@ -599,24 +603,71 @@ class RollingOccupancyMap:
     def _update_window(self, position: NDArray[np.float64]) -> tuple[int, int, int]:
         """Bring the active set in line with the policy. Returns (created, evicted, requested)."""
         ctx = self._context(position)
-        wanted = wanted_chunks(self._policy, ctx, _search_radius(self._policy, ctx.current_chunk))
-        wanted_keys = dict(wanted).keys()  # set operations in C, not a Python loop
-        self._wanted = wanted_keys | self._pinned
-        evicted = self._evict([key for key in self._active if key not in self._wanted])
+        radius = _search_radius(self._policy, ctx.current_chunk)
+        if type(self._policy) is NeighborhoodPolicy:  # the same cube around any chunk
+            leaving, entering = self._cube_window_change(self._policy, ctx.current_chunk, radius)
+        else:
+            leaving, entering = self._judged_window_change(ctx, radius)
+        evicted = self._evict(leaving)
         if self._io is not None:
             for key in [k for k in self._pending if k not in self._wanted]:
                 if self._io.cancel_load(key):
                     self._pending.discard(key)
+        created, requested = self._bring_in_all(entering, ctx)
+        return created, evicted, requested
+
+    def _bring_in_all(
+        self, entering: list[tuple[ChunkKey, float]], ctx: PolicyContext
+    ) -> tuple[int, int]:
+        """``_bring_in`` each ``(key, priority)``, in order; returns (created, requested).
+
+        Each run of keys with nothing on disk and nothing in memory (most of a new face of
+        the window) is created at once, in its place in the order.
+        """
+        keys = [key for key, _ in entering]
+        on_disk = self._io.on_disk_many(keys) if self._io is not None else [False] * len(keys)
         created = requested = 0
-        # Only chunks neither in memory nor on their way need a look (one face of the
-        # window after a move), in the policy's order.
-        absent = wanted_keys - self._active.keys() - self._pending
-        for key, priority in [(key, p) for key, p in wanted if key in absent]:
+        fresh: list[ChunkKey] = []
+        for (key, priority), disk in zip(entering, on_disk, strict=True):
+            if not disk and not self._known(key):
+                fresh.append(key)
+                continue
+            created += self._create_empties(fresh)
+            fresh = []
             is_reference = key == ctx.current_chunk
             outcome = self._bring_in(key, _REFERENCE_PRIORITY if is_reference else priority, ctx)
             created += outcome == "created"
             requested += outcome == "requested"
-        return created, evicted, requested
+        return created + self._create_empties(fresh), requested
+
+    def _known(self, key: ChunkKey) -> bool:
+        """Whether ``key`` is active, on its way in, or deactivated with its cells in memory."""
+        return key in self._active or key in self._pending or key in self._evicting
+
+    def _judged_window_change(
+        self, ctx: PolicyContext, radius: int
+    ) -> tuple[list[ChunkKey], list[tuple[ChunkKey, float]]]:
+        """(leaving, entering) for any policy, asked about every chunk within ``radius``.
+
+        Sets ``_wanted``. Only chunks neither in memory nor on their way enter (one face of
+        the window after a move), in the policy's order.
+        """
+        wanted = wanted_chunks(self._policy, ctx, radius)
+        wanted_keys = dict(wanted).keys()  # set operations in C, not a Python loop
+        self._wanted = wanted_keys | self._pinned
+        leaving = [key for key in self._active if key not in self._wanted]
+        absent = wanted_keys - self._active.keys() - self._pending
+        return leaving, [(key, p) for key, p in wanted if key in absent]
+
+    def _cube_window_change(
+        self, policy: NeighborhoodPolicy, centre: ChunkKey, radius: int
+    ) -> tuple[list[ChunkKey], list[tuple[ChunkKey, float]]]:
+        """``_judged_window_change`` for the neighbourhood policy, from arrays (window.py)."""
+        self._wanted = CubeWanted(centre, radius, set(self._pinned))
+        offsets, priorities = neighbourhood_window(policy, radius)
+        return cube_window_change(
+            list(self._active), centre, radius, offsets, priorities, self._pinned, self._pending
+        )
 
     def _bring_in(self, key: ChunkKey, priority: float, ctx: PolicyContext) -> str:
         """Make ``key`` active or on its way: ``created``, ``requested`` or ``present``."""
@@ -638,8 +689,14 @@ class RollingOccupancyMap:
 
     def _create_empty(self, key: ChunkKey) -> None:
         """Make ``key`` active as a new, empty chunk (none of its cells is in the grid)."""
-        self._activate(key, dirty=False)
-        self._cell_free.add(key)
+        self._create_empties([key])
+
+    def _create_empties(self, keys: list[ChunkKey]) -> int:
+        """``_create_empty`` for each of ``keys`` (none of them known), in order; their count."""
+        self._active.update(dict.fromkeys(keys, False))
+        self._cell_free.update(keys)
+        self._set_in_table_many(keys, _TABLE_CLEAN)
+        return len(keys)
 
     def _is_stale_on_disk(self, key: ChunkKey, ctx: PolicyContext) -> bool:
         """The temporal policy's "too old", judged on the file on disk.
@@ -927,6 +984,18 @@ class RollingOccupancyMap:
         """Set the dirty flag of the active chunk ``key``, in the lookup table too."""
         self._active[key] = dirty
         self._set_in_table(key, _TABLE_DIRTY if dirty else _TABLE_CLEAN)
+
+    def _set_in_table_many(self, keys: list[ChunkKey], entry: int) -> None:
+        """``_set_in_table`` for each of ``keys``, in arrays (a new face of the window)."""
+        if self._table is None or not keys:
+            return
+        lut_lo, active = self._table.lut_lo, self._table.active
+        index = np.array(keys, dtype=np.int64) - lut_lo
+        inside = np.all((index >= 0) & (index < active.shape), axis=1)
+        index = index[inside]
+        active[index[:, 0], index[:, 1], index[:, 2]] = entry
+        if entry and not inside.all():
+            self._table = None  # outside the table: build it again at the next update
 
     def _set_in_table(self, key: ChunkKey, entry: int) -> None:
         """Keep the lookup table in step with a key that came, left or changed its flag."""

@@ -3,6 +3,7 @@
 * :mod:`~rolling_bonxai.chunks.coordinates`: which chunk owns which voxel (SPEC A6).
 * :mod:`~rolling_bonxai.chunks.transitions`: when the reference chunk moves (A7).
 * :mod:`~rolling_bonxai.chunks.policies`: which chunks to keep in memory (A8).
+* :mod:`~rolling_bonxai.chunks.window`: what enters and leaves a cube window as it moves.
 * :mod:`~rolling_bonxai.chunks.timestamp`: what a chunk's ``.timestamp`` file holds.
 """
 
@@ -28,11 +29,13 @@ from rolling_bonxai.chunks.policies import (
     PolicyContext,
     TemporalNeighborhoodPolicy,
     make_policy,
+    neighbourhood_window,
     prepare_window,
     wanted_chunks,
 )
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.chunks.transitions import TransitionManager, TransitionState
+from rolling_bonxai.chunks.window import CubeWanted, cube_window_change
 from rolling_bonxai.types import ChunkKey
 
 __all__ = [
@@ -40,6 +43,7 @@ __all__ = [
     "ChunkCoordinateSystem",
     "ChunkKey",
     "ChunkTimestamp",
+    "CubeWanted",
     "LoadingPolicy",
     "NeighborhoodPolicy",
     "NeighbourType",
@@ -52,10 +56,12 @@ __all__ = [
     "as_chunk_key",
     "chebyshev_distance",
     "corner_neighbours",
+    "cube_window_change",
     "edge_neighbours",
     "face_neighbours",
     "make_policy",
     "neighbour_type",
+    "neighbourhood_window",
     "neighbours_within",
     "prepare_window",
     "wanted_chunks",

@@ -40,6 +40,7 @@ __all__ = [
     "PolicyContext",
     "TemporalNeighborhoodPolicy",
     "make_policy",
+    "neighbourhood_window",
     "prepare_window",
     "wanted_chunks",
 ]
@@ -460,6 +461,17 @@ def prepare_window(policy: LoadingPolicy, search_radius: int) -> None:
     """
     if type(policy) is NeighborhoodPolicy:
         _neighbourhood_window(policy, search_radius)
+
+
+def neighbourhood_window(
+    policy: NeighborhoodPolicy, search_radius: int
+) -> tuple[NDArray[np.int64], list[float]]:
+    """What ``wanted_chunks`` gives around chunk (0, 0, 0): (K, 3) offsets, K priorities.
+
+    Around any other chunk it gives the same offsets, in the same order, with the same
+    priorities. Worked out once per policy and radius (``prepare_window``).
+    """
+    return _neighbourhood_window(policy, search_radius)
 
 
 @functools.lru_cache(maxsize=4)

@@ -82,3 +82,33 @@ def test_a_rebuilt_table_takes_the_chunks_flags(store_root: Path) -> None:
         rm.insert_point_cloud(np.zeros((0, 3)), far)  # and again, chunk 25 loads clean
         rm.insert_point_cloud(blob((40.0, 0.5, 0.3)), far)
         assert (25, 0, 0) in rm.dirty_chunks()
+
+
+def test_a_scan_to_its_full_range_marks_every_chunk_it_changed(store_root: Path) -> None:
+    """Only the part of the table a scan can reach is read for its touched marks: rays to
+    their full range in 26 directions, from sensors near chunk faces, still make every chunk
+    whose cells they changed dirty, and leave no mark behind."""
+    range_m = 3.3  # the window (radius 3: 11.2 m) reaches past it
+    overrides: dict[str, object] = {"sensor_model.max_range": range_m}
+    steps = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)])
+    steps = steps[np.any(steps != 0, axis=1)]
+    directions = steps / np.linalg.norm(steps, axis=1)[:, None]
+    params = rolling_params(store_root, radius=3, overrides=overrides)
+    with RollingOccupancyMap(params, deterministic=True) as rm:
+        for sensor in ([0.0, 0.0, 0.0], [0.79, -0.79, 0.79], [-0.75, 0.3, -0.79]):
+            for scale in (0.999, 1.0, 1.5):  # hits just inside the range, at it, misses past it
+                assert rm.flush()
+                before = cell_values(rm)
+                origin = np.asarray(sensor)
+                rm.insert_point_cloud(origin + directions * range_m * scale, origin)
+                changed = [v for v, x in cell_values(rm).items() if before.get(v) != x]
+                keys = rm.coordinate_system.chunk_from_voxel(np.array(changed)).tolist()
+                chunks = {(x, y, z) for x, y, z in keys}
+                assert len(chunks) > 20, (sensor, scale)  # the rays reach chunks on every side
+                assert chunks <= set(rm.dirty_chunks()), (sensor, scale)
+                assert rm._table is not None and not rm._table.dirty.any()
+
+
+def cell_values(rm: RollingOccupancyMap) -> dict[tuple[int, int, int], int]:
+    voxels, values = rm.cells()
+    return {(x, y, z): v for (x, y, z), v in zip(voxels.tolist(), values.tolist(), strict=True)}

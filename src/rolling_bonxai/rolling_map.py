@@ -541,21 +541,42 @@ class RollingOccupancyMap:
         self._map.insert_point_cloud(cloud, sensor, range_m, chunk_filter=chunk_filter)
         result = self._map.last_result
         assert result is not None
-        self._mark_touched_dirty(chunk_filter)
+        self._mark_touched_dirty(chunk_filter, self._reach_chunks(sensor, range_m))
         nonfinite = self._map.dropped_nonfinite_points - self._counters.nonfinite_points
         self._counters.nonfinite_points = self._map.dropped_nonfinite_points
         self._counters.dropped_points += result.dropped_points
         return _Integrated(result.dropped_points, result.changed_cells, nonfinite)
 
-    def _mark_touched_dirty(self, chunk_filter: ChunkFilter) -> None:
-        """Mark dirty the clean chunks the update touched.
+    def _mark_touched_dirty(
+        self, chunk_filter: ChunkFilter, reach: tuple[ChunkKey, ChunkKey]
+    ) -> None:
+        """Mark dirty the clean chunks the update touched, all of them within ``reach``.
 
         Only those need a look: the table already knows which touched chunks were dirty,
-        and most of a scan's chunks were written to by the scans before it.
+        and most of a scan's chunks were written to by the scans before it. Only the part
+        of the table the scan can reach is read (a large window's table is 100 times
+        larger).
         """
-        for key in chunk_filter.take_touched(_TABLE_CLEAN, _TABLE_DIRTY):  # table set too
+        touched = chunk_filter.take_touched(_TABLE_CLEAN, _TABLE_DIRTY, reach)  # table set too
+        for key in touched:
             self._active[key] = True
             self._cell_free.discard(key)
+
+    def _reach_chunks(
+        self, sensor: NDArray[np.float64], range_m: float
+    ) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """(lo, hi), inclusive: the chunks of every voxel within ``range_m`` of ``sensor``.
+
+        A scan touches no voxel farther than its range from the sensor (points past it
+        are cut to it); one voxel of margin on each side covers the rounding. In Python
+        ints: a handful of numpy calls would cost more than the table pass they save.
+        """
+        inv = 1.0 / self._map.resolution
+        n, offset = self._coords.voxels_per_chunk, self._coords.voxel_offset
+        x, y, z = sensor.tolist()
+        lo = [(math.floor((c - range_m) * inv) - 1 + offset) // n for c in (x, y, z)]
+        hi = [(math.floor((c + range_m) * inv) + 1 + offset) // n for c in (x, y, z)]
+        return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
     def _check_reach(
         self, cloud: NDArray[np.float64], sensor: NDArray[np.float64], range_m: float

@@ -86,3 +86,30 @@ def test_take_touched_claims_the_clean_touched_chunks(
     assert chunk_filter.take_touched(1, 2) == want
     assert np.array_equal(active, np.where(claimed, 2, before))
     assert not chunk_filter.dirty.any() and chunk_filter.dirty_chunks() == []
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_take_touched_within_a_box_reads_only_the_box(
+    monkeypatch: pytest.MonkeyPatch, compiled: bool
+) -> None:
+    """Marks inside the box (keys, inclusive, clipped to the table) are claimed and cleared;
+    those outside stay as they were."""
+    from rolling_bonxai.grid.scan import ChunkFilter
+
+    kernel = _kernels.take_touched
+    monkeypatch.setattr(_kernels, "take_touched", kernel if compiled else kernel.py_func)
+    rng = np.random.default_rng(6)
+    lut_lo = np.array([-1, 2, -3], dtype=np.int64)
+    active = rng.integers(0, 3, (4, 5, 6)).astype(np.uint8)
+    before = active.copy()
+    chunk_filter = ChunkFilter(8, 4, lut_lo, active)
+    chunk_filter.dirty[...] = rng.integers(0, 2, active.shape)
+    marks = chunk_filter.dirty.copy()
+    inside = np.zeros(active.shape, dtype=bool)
+    inside[1:3, :3, 2:] = True  # keys x 0..1, y 2..4 (from below the table), z -1..9 (past it)
+    claimed = inside & (marks == 1) & (before == 1)
+    want = [tuple(int(c) for c in index + lut_lo) for index in np.argwhere(claimed)]
+    assert len(want) > 2
+    assert chunk_filter.take_touched(1, 2, ((0, -5, -1), (1, 4, 9))) == want
+    assert np.array_equal(active, np.where(claimed, 2, before))
+    assert np.array_equal(chunk_filter.dirty, np.where(inside, 0, marks))

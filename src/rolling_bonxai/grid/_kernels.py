@@ -1223,22 +1223,27 @@ def take_touched(
     lut_lo: np.ndarray,
     clean_entry: Int,
     dirty_entry: Int,
+    box_lo: np.ndarray,
+    box_hi: np.ndarray,
 ) -> np.ndarray:
     """Chunks an update touched whose ``active`` entry is ``clean_entry``; clears ``touched``.
 
     Args:
         active: (X, Y, Z) uint8 table of chunks from chunk ``lut_lo``; the entries returned
             are set to ``dirty_entry``.
-        touched: (X, Y, Z) uint8, nonzero where the update touched a chunk; all zero after.
+        touched: (X, Y, Z) uint8, nonzero where the update touched a chunk; all zero after,
+            provided every nonzero entry lies in the box.
+        box_lo, box_hi: (3,) int64 table indices, the box [box_lo, box_hi) to look in
+            (within the table).
 
     Returns:
         (K, 3) int64 chunk keys, in the table's C order.
     """
     keys = np.zeros((0, 3), dtype=np.int64)
     count = 0
-    for i in range(active.shape[0]):
-        for j in range(active.shape[1]):
-            for m in range(active.shape[2]):
+    for i in range(box_lo[0], box_hi[0]):
+        for j in range(box_lo[1], box_hi[1]):
+            for m in range(box_lo[2], box_hi[2]):
                 if touched[i, j, m] and active[i, j, m] == clean_entry:
                     if count == keys.shape[0]:
                         grown = np.zeros((2 * count + 8, 3), dtype=np.int64)

@@ -88,14 +88,36 @@ class ChunkFilter:
         keys = np.stack(np.unravel_index(flat, self.dirty.shape), axis=1) + self.lut_lo
         return [(int(x), int(y), int(z)) for x, y, z in keys.tolist()]
 
-    def take_touched(self, clean_entry: int, dirty_entry: int) -> list[tuple[int, int, int]]:
+    def take_touched(
+        self,
+        clean_entry: int,
+        dirty_entry: int,
+        within: tuple[tuple[int, int, int], tuple[int, int, int]] | None = None,
+    ) -> list[tuple[int, int, int]]:
         """Keys of the touched chunks whose ``active`` entry was ``clean_entry``.
 
         Those entries become ``dirty_entry``, and the touched marks (``dirty``) are cleared,
-        so the filter can serve the next update. One kernel pass over the table: the
-        per-scan bookkeeping of a rolling map.
+        so the filter can serve the next update. One kernel pass over the table, or over
+        the part of it in ``within``: the per-scan bookkeeping of a rolling map.
+
+        Args:
+            clean_entry, dirty_entry: ``active`` entries of a clean and a dirty chunk.
+            within: (lo, hi) chunk keys, inclusive: where the updates since the last call
+                can have touched chunks (a scan's reach). None: the whole table.
         """
-        keys = k.take_touched(self.active, self.dirty, self.lut_lo, clean_entry, dirty_entry)
+        shape = self.active.shape
+        box = [(0, size) for size in shape]
+        if within is not None:
+            origin = self.lut_lo.tolist()
+            box = [
+                (min(max(lo - o, 0), size), min(max(hi - o + 1, 0), size))
+                for lo, hi, o, size in zip(within[0], within[1], origin, shape, strict=True)
+            ]
+        lo = np.array([start for start, _ in box], dtype=np.int64)
+        hi = np.array([end for _, end in box], dtype=np.int64)
+        keys = k.take_touched(
+            self.active, self.dirty, self.lut_lo, clean_entry, dirty_entry, lo, hi
+        )
         return [(x, y, z) for x, y, z in keys.tolist()]
 
 

@@ -564,7 +564,7 @@ class RollingOccupancyMap:
 
     def _reach_chunks(
         self, sensor: NDArray[np.float64], range_m: float
-    ) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    ) -> tuple[ChunkKey, ChunkKey]:
         """(lo, hi), inclusive: the chunks of every voxel within ``range_m`` of ``sensor``.
 
         A scan touches no voxel farther than its range from the sensor (points past it

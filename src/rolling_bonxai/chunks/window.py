@@ -7,7 +7,7 @@ memory, with no set of every wanted key (35,937 of them at radius 16): the map a
 :func:`cube_window_change`, and keeps :class:`CubeWanted` as its set of wanted chunks.
 
 Pure: keys in, keys out. The answers are exactly those of the set operations they
-replace (``tests/test_window.py`` checks them against those).
+replace (``tests/chunks/test_window.py`` checks them against those).
 """
 
 from __future__ import annotations

@@ -546,19 +546,15 @@ class ChunkIO:
     def on_disk_many(self, keys: Iterable[ChunkKey]) -> list[bool]:
         """``on_disk`` of each key, in order (one lock for all)."""
         checked = [as_chunk_key(key) for key in keys]
-        with self._lock:
-            queued = [self._queued_on_disk_locked(key) for key in checked]
-        return [
-            self._store.contains(key) if answer is None else answer
-            for key, answer in zip(checked, queued, strict=True)
-        ]
-
-    def _queued_on_disk_locked(self, key: ChunkKey) -> bool | None:
-        """``on_disk`` as the key's queued operations decide it; None if none is queued."""
-        state = self._keys.get(key)
-        if state is not None and state.ops:
-            return isinstance(state.ops[-1], _SaveOp)
-        return None
+        with self._lock:  # the keys with operations queued: their last one decides
+            states = self._keys
+            queued = {
+                key: isinstance(states[key].ops[-1], _SaveOp)
+                for key in checked
+                if key in states and states[key].ops
+            }
+        stored = self._store.contains_many(checked)
+        return [queued.get(key, found) for key, found in zip(checked, stored, strict=True)]
 
     def snapshot(self, key: ChunkKey) -> ChunkCells | None:
         """The newest snapshot of ``key`` held in memory (save pending or failed), else None."""

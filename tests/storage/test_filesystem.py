@@ -50,6 +50,7 @@ def test_layout_and_names(tmp_path: Path) -> None:
         assert store.contains(key)
     assert store.keys() == {(-3, 7, -2), (1000000, -1000000, 999999), (0, 0, 0)}
     assert not store.contains((1, 1, 1))
+    assert store.contains_many([(0, 0, 0), (1, 1, 1), (-3, 7, -2)]) == [True, False, True]
     assert store.bytes_written == sum(
         len(b"data" + n.encode()) for n in ["-3_7_-2", "0_0_0"]
     ) + len(b"data1000000_-1000000_999999")

@@ -61,6 +61,7 @@ def test_round_trip_versions_stamps_and_protocol(pg_url: str) -> None:
         stamp = s.write(key, data, 1000)
         assert (stamp.creation_ns, stamp.modified_ns, stamp.count) == (1000, 1000, 0)
         assert s.contains(key) and s.version(key) == 1
+        assert s.contains_many([(9, 9, 9), key]) == [False, True]
         assert s.read(key, 2000) == data
         assert s.timestamp(key) is not None and s.timestamp(key).count == 1  # type: ignore[union-attr]
         s.write(key, data, 3000)

@@ -12,6 +12,7 @@ Every method may be called from several threads at once. Chunk bytes are opaque 
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 from urllib.parse import unquote, urlsplit
@@ -80,6 +81,10 @@ class ChunkStore(Protocol):
 
     def contains(self, key: Key) -> bool:
         """Whether a chunk is stored for ``key`` (from an index; cheap)."""
+        ...
+
+    def contains_many(self, keys: Iterable[Key]) -> list[bool]:
+        """``contains`` of each key, in order (one look at the index)."""
         ...
 
     def timestamp(self, key: Key) -> ChunkTimestamp | None:

@@ -39,7 +39,7 @@ import secrets
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from importlib import metadata
@@ -411,6 +411,12 @@ class FileChunkStore:
         """Whether a ``.chunk`` exists for ``key`` (from the index; no filesystem access)."""
         with self._lock:
             return key in self._index
+
+    def contains_many(self, keys: Iterable[Key]) -> list[bool]:
+        """``contains`` of each key, in order, under one lock."""
+        with self._lock:
+            index = self._index
+            return [key in index for key in keys]
 
     def timestamp(self, key: Key) -> ChunkTimestamp | None:
         """The chunk's stamp from the index; ``None`` if absent or its stamp was unreadable."""

@@ -43,7 +43,7 @@ import re
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from importlib import metadata
 from types import TracebackType
@@ -440,6 +440,12 @@ class PostgresChunkStore:
         """Whether ``key`` has a row, as of the last poll or own write."""
         with self._lock:
             return key in self._index
+
+    def contains_many(self, keys: Iterable[Key]) -> list[bool]:
+        """``contains`` of each key, in order, under one lock."""
+        with self._lock:
+            index = self._index
+            return [key in index for key in keys]
 
     def timestamp(self, key: Key) -> ChunkTimestamp | None:
         """The chunk's stamps, as of the last poll or own write."""

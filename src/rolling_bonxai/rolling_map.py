@@ -656,7 +656,9 @@ class RollingOccupancyMap:
             created += self._create_empties(fresh)
             fresh = []
             is_reference = key == ctx.current_chunk
-            outcome = self._bring_in(key, _REFERENCE_PRIORITY if is_reference else priority, ctx)
+            outcome = self._bring_in(
+                key, _REFERENCE_PRIORITY if is_reference else priority, ctx, on_disk=disk
+            )
             created += outcome == "created"
             requested += outcome == "requested"
         return created + self._create_empties(fresh), requested
@@ -690,14 +692,19 @@ class RollingOccupancyMap:
             list(self._active), centre, radius, offsets, priorities, self._pinned, self._pending
         )
 
-    def _bring_in(self, key: ChunkKey, priority: float, ctx: PolicyContext) -> str:
-        """Make ``key`` active or on its way: ``created``, ``requested`` or ``present``."""
+    def _bring_in(
+        self, key: ChunkKey, priority: float, ctx: PolicyContext, *, on_disk: bool
+    ) -> str:
+        """Make ``key`` active or on its way: ``created``, ``requested`` or ``present``.
+
+        ``on_disk``: ``ChunkIO.on_disk(key)``, as ``_bring_in_all`` asked it for all its keys.
+        """
         if key in self._active or key in self._pending:
             return "present"
         if key in self._evicting:  # left and came back before its cells were taken out
             self._activate(key, dirty=self._evicting.pop(key))
             return "present"
-        if self._io is not None and self._io.on_disk(key):
+        if self._io is not None and on_disk:
             if self._is_stale_on_disk(key, ctx):
                 self._io.set_aside(key, "stale")
                 self._create_empty(key)  # a fresh chunk replaces the stale file
@@ -1186,8 +1193,7 @@ class RollingOccupancyMap:
                 ctx = self._context(self._coords.chunk_center(self.current_chunk))
                 self._pinned.update(keys)
                 self._wanted.update(keys)
-                for key in keys:
-                    self._bring_in(key, _REFERENCE_PRIORITY, ctx)
+                self._bring_in_all([(key, _REFERENCE_PRIORITY) for key in keys], ctx)
             if wait and self._io is not None:
                 self._io.wait_for_loads(timeout_s=timeout_s)
                 with self._writing():

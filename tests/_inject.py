@@ -94,7 +94,8 @@ def first_steps(functions: list[Callable[..., Any]], run: Callable[[], object]) 
 def assert_sound(grid: VoxelGrid) -> None:
     """Array sizes agree, the hash table indexes exactly the used blocks, counts match.
 
-    The free rows are exactly those on the free-row stack, and their masks are empty.
+    The free rows are exactly those on the free-row stack (none is, in append mode), and
+    their masks are empty.
     """
     arrays = grid._arrays
     capacities = {a.shape[0] for a in arrays[1:]}
@@ -108,12 +109,14 @@ def assert_sound(grid: VoxelGrid) -> None:
     while row >= 0 and len(stacked) <= rows:
         stacked.append(row)
         row = int(coords[row, 1])
-    assert sorted(stacked) == sorted(free), "the free-row stack misses or repeats rows"
+    on_stack = set() if grid.appends_rows else free
+    assert sorted(stacked) == sorted(on_stack), "the free-row stack misses or repeats rows"
     assert grid.block_count == rows - len(free)
     table = arrays.table
     used = table[table[:, 3] != k.EMPTY_SLOT]
     assert sorted(map(tuple, used.tolist())) == sorted(
         (*map(int, coords[i]), i) for i in range(rows) if i not in free
     )
+    assert not arrays.mask[sorted(free)].any(), "a free row has cells"
     bits = int(np.unpackbits(arrays.mask[:rows].view(np.uint8)).sum())
     assert bits == grid.cell_count

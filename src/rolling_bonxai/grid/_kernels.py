@@ -11,13 +11,16 @@ Data layout (one ``VoxelGrid``):
                                     and block index per slot (index -1 = empty slot); keys are
                                     stored inline so a probe touches one cache line. T is a
                                     power of two, load <= 1/2
-* ``meta``          int64  (4,)     [rows in use, existing cells, free rows, first free row]
+* ``meta``          int64  (5,)     [rows in use, existing cells, free rows, first free row,
+                                    append mode (1: new blocks never take free rows)]
 
 Cell index inside a block: ``(x & 7) | (y & 7) << 3 | (z & 7) << 6`` (Bonxai's leaf index).
 Rows ``0 .. meta[0]-1`` hold a block each or are free. Removing a block frees its row in
 place (nothing moves): the row's coordinate becomes ``(FREE_ROW, next free row or -1, 0)``,
 a stack of free rows that new blocks take first, so a free row never matches a lookup (block
-coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero.
+coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero. In append mode no
+row goes on the stack (its next row is -1): new blocks always take the row after the last,
+next to the blocks created just before them, and ``compact_rows`` closes the gaps.
 
 Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
 Capacity is never grown inside a kernel: long kernels check before each step that the
@@ -44,7 +47,8 @@ META_ROWS = 0
 META_CELLS = 1
 META_FREE_ROWS = 2
 META_FIRST_FREE = 3
-META_SIZE = 4
+META_APPEND = 4
+META_SIZE = 5
 FREE_ROW = -(2**31)  # block_coords[row, 0] of a free row
 
 # Indices into the ``counters`` array of ``insert_scan``.
@@ -190,9 +194,12 @@ def _free_block(table: np.ndarray, block_coords: np.ndarray, meta: np.ndarray, b
     )
     _table_remove_slot(table, block_coords, slot)
     block_coords[b, 0] = FREE_ROW
-    block_coords[b, 1] = meta[META_FIRST_FREE]
     block_coords[b, 2] = 0
-    meta[META_FIRST_FREE] = b
+    if meta[META_APPEND]:
+        block_coords[b, 1] = -1
+    else:
+        block_coords[b, 1] = meta[META_FIRST_FREE]
+        meta[META_FIRST_FREE] = b
     meta[META_FREE_ROWS] += 1
 
 
@@ -205,30 +212,60 @@ def compact_rows(
     touched: np.ndarray,
     touched_scan: np.ndarray,
     meta: np.ndarray,
-) -> None:
-    """Move the last blocks into the free rows until rows ``0 .. blocks-1`` hold every block."""
-    hole = 0
-    last = meta[META_ROWS] - 1
-    while True:
-        while hole < last and block_coords[hole, 0] != FREE_ROW:
-            hole += 1
-        while last > hole and block_coords[last, 0] == FREE_ROW:
-            last -= 1
-        if hole >= last:
-            break
-        slot = _find_slot(
-            table, block_coords, block_coords[last, 0], block_coords[last, 1], block_coords[last, 2]
-        )
-        table[slot, 3] = hole
-        block_coords[hole, :] = block_coords[last, :]
-        logodds[hole, :] = logodds[last, :]
-        mask[hole, :] = mask[last, :]
-        touched[hole, :] = touched[last, :]
-        touched_scan[hole] = touched_scan[last]
-        block_coords[last, 0] = FREE_ROW
-    meta[META_ROWS] -= meta[META_FREE_ROWS]
-    meta[META_FREE_ROWS] = 0
+    cursor: np.ndarray,
+    max_moves: Int,
+) -> bool:
+    """Slide blocks down over the free rows below them, keeping their order; resumable.
+
+    ``cursor`` is int64 (2,): [next row to fill, next row to read], [0, 0] to begin; the
+    rows between the two are free. Moves at most ``max_moves`` blocks, then returns False;
+    the table, counts and masks are right after every call, and a later call with the same
+    cursor goes on. Between calls, cells may change and blocks may go, but a new block must
+    not take a free row (append mode) and the rows must not be reordered. Returns True once
+    the pass reaches the last row, with the cursor back at [0, 0]: the rows past the last
+    block are given up, the free-row stack is empty, and the only free rows left are those
+    freed below the cursor between calls.
+    """
+    dst = cursor[0]
+    src = cursor[1]
+    end = meta[META_ROWS]
+    moves = 0
+    while src < end and moves < max_moves:
+        if block_coords[src, 0] != FREE_ROW:
+            if src != dst:
+                slot = _find_slot(
+                    table,
+                    block_coords,
+                    block_coords[src, 0],
+                    block_coords[src, 1],
+                    block_coords[src, 2],
+                )
+                table[slot, 3] = dst
+                for a in range(3):
+                    block_coords[dst, a] = block_coords[src, a]
+                for i in range(LEAF_CELLS):
+                    logodds[dst, i] = logodds[src, i]
+                for w in range(MASK_WORDS):
+                    mask[dst, w] = mask[src, w]
+                    touched[dst, w] = touched[src, w]
+                    mask[src, w] = 0
+                touched_scan[dst] = touched_scan[src]
+                block_coords[src, 0] = FREE_ROW
+                block_coords[src, 1] = -1
+                block_coords[src, 2] = 0
+                moves += 1
+            dst += 1
+        src += 1
+    if src < end:
+        cursor[0] = dst
+        cursor[1] = src
+        return False
+    meta[META_FREE_ROWS] -= end - dst
+    meta[META_ROWS] = dst
     meta[META_FIRST_FREE] = -1
+    cursor[0] = 0
+    cursor[1] = 0
+    return True
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -74,13 +74,21 @@ class OccupancyMap:
     Args:
         resolution: voxel edge length, metres.
         options: sensor model (probabilities); defaults to the original's.
+        append_rows: new blocks never take the rows of removed ones; the owner closes the
+            gaps with ``grid.compact`` (see :class:`VoxelGrid`).
     """
 
-    def __init__(self, resolution: float, options: OccupancyOptions | None = None) -> None:
+    def __init__(
+        self,
+        resolution: float,
+        options: OccupancyOptions | None = None,
+        *,
+        append_rows: bool = False,
+    ) -> None:
         self._resolution = check_resolution(resolution)
         self._inv_resolution = 1.0 / self._resolution
         self._options = options if options is not None else OccupancyOptions()
-        self._grid = VoxelGrid()
+        self._grid = VoxelGrid(append_rows=append_rows)
         self._scan_id = 0
         self._hit_points_added = 0
         self._miss_points_added = 0

@@ -355,10 +355,10 @@ def _create_missing_blocks(
 
     Many new blocks (a first scan, a scan into unmapped space) mean many first writes of
     fresh memory: a second thread faults their pages in meanwhile. The rows of removed
-    blocks (a rolling map's evictions) are resident already and are taken first.
+    blocks are resident already and, unless the grid appends rows, are taken first.
     """
     waiting = int(np.count_nonzero(ray_todo))
-    new_rows = _PREFAULT_ROWS_PER_RAY * waiting - grid.free_row_count
+    new_rows = _PREFAULT_ROWS_PER_RAY * waiting - grid.reusable_row_count
     faulting: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
     if new_rows >= _PREFAULT_MIN_ROWS:
         faulting = grid.faulting_ahead(min(_PREFAULT_MAX_ROWS, new_rows))

@@ -142,11 +142,17 @@ def _grouped(voxels: NDArray[np.int32], values: NDArray[np.int32]) -> BoxBlocks:
 
 
 class VoxelGrid:
-    """Sparse grid of int32 log-odds cells keyed by int32 voxel index."""
+    """Sparse grid of int32 log-odds cells keyed by int32 voxel index.
 
-    __slots__ = ("_meta", "_storage")
+    Removing blocks frees their rows. By default new blocks take the free rows first. With
+    ``append_rows`` they always take the row after the last, next to the blocks created
+    just before them (a scan's new blocks lie together in memory); the owner then closes
+    the gaps with :meth:`compact`, a slice at a time.
+    """
 
-    def __init__(self, initial_blocks: int = _INITIAL_BLOCKS) -> None:
+    __slots__ = ("_compaction", "_meta", "_storage")
+
+    def __init__(self, initial_blocks: int = _INITIAL_BLOCKS, *, append_rows: bool = False) -> None:
         capacity = max(8, int(initial_blocks))
         arrays = _GridArrays(
             table=np.full((_table_size_for(capacity), 4), k.EMPTY_SLOT, dtype=np.int32),
@@ -169,6 +175,8 @@ class VoxelGrid:
             self._storage = _Storage(_GridArrays._make((arrays.table, *views)), room)
         self._meta = np.zeros(k.META_SIZE, dtype=np.int64)
         self._meta[k.META_FIRST_FREE] = -1
+        self._meta[k.META_APPEND] = int(append_rows)
+        self._compaction = np.zeros(2, dtype=np.int64)  # compact_rows's cursor
 
     @property
     def _arrays(self) -> _GridArrays:
@@ -182,13 +190,23 @@ class VoxelGrid:
 
     @property
     def row_count(self) -> int:
-        """Rows in use: one per block, plus the rows of removed blocks that new ones reuse."""
+        """Rows in use: one per block, plus the free rows of removed blocks."""
         return int(self._meta[k.META_ROWS])
 
     @property
     def free_row_count(self) -> int:
-        """Rows of removed blocks, which the next new blocks take before any new row."""
+        """Rows of removed blocks, not yet taken by new blocks or closed by :meth:`compact`."""
         return int(self._meta[k.META_FREE_ROWS])
+
+    @property
+    def appends_rows(self) -> bool:
+        """Whether new blocks always take a new row (free rows wait for :meth:`compact`)."""
+        return bool(self._meta[k.META_APPEND])
+
+    @property
+    def reusable_row_count(self) -> int:
+        """Free rows the next new blocks will take before any new row (none when appending)."""
+        return 0 if self.appends_rows else self.free_row_count
 
     @property
     def cell_count(self) -> int:
@@ -202,8 +220,8 @@ class VoxelGrid:
 
     @property
     def memory_usage_bytes(self) -> int:
-        """Bytes used by allocated blocks plus the hash table."""
-        return self.block_count * BLOCK_BYTES + int(self._arrays.table.nbytes)
+        """Bytes of the rows in use (blocks, free rows not yet taken or closed) and the table."""
+        return self.row_count * BLOCK_BYTES + int(self._arrays.table.nbytes)
 
     @property
     def reserved_bytes(self) -> int:
@@ -275,8 +293,8 @@ class VoxelGrid:
         For a caller about to create many blocks: their first writes would otherwise fault
         each page in on the creating thread. Rows up to ``rows_ahead`` past the row count
         become resident (contents unchanged), so at most that many unused rows stay
-        resident afterwards; the free rows, which new blocks take first, are resident
-        already. Nothing happens outside a reservation.
+        resident afterwards; the reusable free rows, which new blocks take first, are
+        resident already. Nothing happens outside a reservation.
         """
         room = self._storage.room
         if room is None:
@@ -284,16 +302,38 @@ class VoxelGrid:
         meta = self._meta
         return populated_ahead(room, lambda: int(meta[k.META_ROWS]), rows_ahead)
 
+    def compact(self, max_moves: int | None = None) -> bool:
+        """Close the gaps of free rows: blocks slide down, keeping their order.
+
+        Moves at most ``max_moves`` blocks (all of them if None), then returns; the next
+        call goes on where this one stopped. The grid stays whole between calls and may be
+        read, changed and grown, but only an appending grid may create blocks meanwhile
+        (``max_moves`` needs ``append_rows``). Cells and the order of :meth:`cells` are
+        unchanged. Returns True once the pass is over: then no row is free but those freed
+        behind it between calls, which the next pass closes.
+
+        Raises:
+            ValueError: ``max_moves`` below 1, or given for a grid that reuses free rows.
+        """
+        if max_moves is not None and (max_moves < 1 or not self.appends_rows):
+            raise ValueError(
+                f"max_moves={max_moves}: a slice of at least 1 block, and only for a grid "
+                "made with append_rows=True (new blocks would take the rows being closed)"
+            )
+        if not self._meta[k.META_FREE_ROWS]:
+            return True
+        moves = self.row_count if max_moves is None else max_moves
+        return bool(k.compact_rows(*self.kernel_arrays, self._compaction, moves))
+
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
-        Cells are unchanged, but blocks move into the free rows first, so the order of
-        :meth:`cells` changes. The next growth starts again from this size. The pages of a
+        Cells and their order are unchanged; blocks slide down over the free rows first
+        (:meth:`compact`). The next growth starts again from this size. The pages of a
         reservation past the used blocks go back to the system. All-or-nothing, like
         :meth:`grow` (the moves are one kernel call, before any array is replaced).
         """
-        if self._meta[k.META_FREE_ROWS]:
-            k.compact_rows(*self.kernel_arrays)
+        self.compact()
         old = self._storage
         used = self.row_count  # the block count, now that no row is free
         shrunk = old

@@ -94,6 +94,8 @@ _MAINTENANCE_SHARE = 0.25  # time for load merges per scan, as a share of the up
 _TYPICAL_UPDATES = 31  # updates whose median time sets the maintenance budgets
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 _EVICTION_SHARE = 0.25  # time for evictions per scan, as a share of the update time
+_COMPACT_FREE_SHARE = 0.5  # free rows, as a share of the blocks, that start a compaction
+_COMPACT_SLICE_BLOCKS = 1024  # blocks one compaction slice moves (about 2 MB, ~0.2 ms)
 _IDLE_POLL_S = 0.02  # idle thread: pause between looks at loads still in flight, seconds
 _FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
 # Entries of the update's table of active chunks (any nonzero entry is active to the kernel).
@@ -281,7 +283,10 @@ class RollingOccupancyMap:
         self._coords = ChunkCoordinateSystem(
             p.occupancy.resolution, p.rolling.coordinate_system.chunk_size
         )
-        self._map = OccupancyMap(p.occupancy.resolution, occupancy_options(p))
+        # New blocks append: a scan's blocks lie together, not in the holes evictions leave
+        # (docs/decisions.md); ``_compact_slice`` closes the holes between scans.
+        self._map = OccupancyMap(p.occupancy.resolution, occupancy_options(p), append_rows=True)
+        self._compacting = False  # a compaction of the grid's rows is under way
         self._transitions = TransitionManager(
             p.rolling.transition_manager.hysteresis_ratio, self._coords
         )
@@ -479,12 +484,15 @@ class RollingOccupancyMap:
             self._recent_integrate_s.append(self._last_integrate_s)
             with self._writing():
                 budget_s = self._eviction_budget_s() - merged_s
+                deadline = time.perf_counter() + budget_s
                 if self._idle is None:
                     share = 0 if loaded and budget_s <= 0 else self._eviction_share(moved)
                     self._drain_evictions(share, budget_s)
                 else:  # the gap after this scan takes the next share; the scan, the rest
                     self._drain_evictions(self._idle_evictions, budget_s)
                     self._idle_evictions = self._eviction_share(transition=False)
+                while self._compact_slice() and time.perf_counter() < deadline:
+                    pass
 
         duration_s = time.perf_counter() - started
         return UpdateStats(
@@ -783,6 +791,25 @@ class RollingOccupancyMap:
         self._map.grid.remove_box(lo, hi)
         del self._evicting[key]
 
+    def _compact_slice(self) -> bool:
+        """Move one slice of the grid's blocks down over its free rows, if a compaction is due.
+
+        A compaction is due while the free rows (left by evictions: new blocks never take
+        them) exceed ``_COMPACT_FREE_SHARE`` of the blocks, and goes on a slice per call;
+        a pass that ends with rows freed behind it meanwhile still over the share starts
+        the next. Each scan moves at least one slice while one is due, so compactions keep
+        up with evictions.
+
+        Returns:
+            Whether a compaction is still due (more slices to move).
+        """
+        grid = self._map.grid
+        if self._compacting or grid.free_row_count > _COMPACT_FREE_SHARE * grid.block_count:
+            done = grid.compact(_COMPACT_SLICE_BLOCKS)
+            over = grid.free_row_count > _COMPACT_FREE_SHARE * grid.block_count
+            self._compacting = not done or over
+        return self._compacting
+
     def _idle_step(self) -> IdleStep:
         """One chunk of the transition work a scan left, on the idle thread (docs/threads.md).
 
@@ -791,10 +818,11 @@ class RollingOccupancyMap:
         is taken out of memory, up to the share of the backlog the last scan left for this
         gap (``_idle_evictions``: the evictions keep their pace, ``ceil(backlog / 8)`` per
         scan, so a chunk the robot comes back to soon is still in memory; only the time they
-        are done in moves). The next scan takes whatever the gap left undone.
+        are done in moves). Then a slice of a compaction under way (``_compact_slice``).
+        The next scan takes whatever the gap left undone.
 
         Returns:
-            ``"worked"`` after one chunk, ``"waiting"`` when only loads in flight are left,
+            ``"worked"`` after one chunk or slice, ``"waiting"`` when only loads in flight are left,
             ``"idle"`` when nothing is left or a mapping call wants the lock.
         """
         with self._writing():
@@ -808,6 +836,9 @@ class RollingOccupancyMap:
                 self._evict_oldest()
                 self._idle_evictions -= 1
                 self._counters.idle_chunks_evicted += 1
+                return "worked"
+            if self._compacting:
+                self._compact_slice()
                 return "worked"
             return "waiting" if self._pending or self._ready else "idle"
 

@@ -95,6 +95,7 @@ def run_side_by_side(
         params = params.with_overrides(**{"rolling.asyncio.idle_maintenance": False})
     single = OccupancyMap(args.resolution, occupancy_options(params))
     single_times, times, moved, integrate, maintenance = [], [], [], [], []
+    rolling_grid_bytes = [0]  # the peak, read between scans (outside the timed calls)
 
     def insert_single(points: np.ndarray, origin: np.ndarray) -> None:
         t0 = time.perf_counter()
@@ -110,6 +111,8 @@ def run_side_by_side(
         moved.append(stats.transition)
         integrate.append(stats.integrate_s)
         maintenance.append(stats.maintenance_s)
+        grid_bytes = rolling.stats().occupancy.grid_memory_bytes
+        rolling_grid_bytes[0] = max(rolling_grid_bytes[0], grid_bytes)
 
     def pace(start: float, index: int) -> None:  # sleep until scan ``index``'s time
         time.sleep(max(0.0, start + index / args.rate_hz - time.perf_counter()))
@@ -132,13 +135,15 @@ def run_side_by_side(
             rolling_first = not rolling_first
         stats = rolling.stats()
     io = stats.io
-    saving = {
+    counts = {
         "saves_written": float(io.saves_completed) if io else 0.0,
         "save_backlog_peak_mib": io.peak_save_backlog_bytes / 2**20 if io else 0.0,
         "urgent_saves": float(io.urgent_saves) if io else 0.0,
         "idle_chunks": float(stats.idle_chunks_evicted + stats.idle_chunks_merged),
+        "rolling_grid_peak_mib": rolling_grid_bytes[0] / 2**20,
+        "single_grid_mib": single.memory_usage_bytes / 2**20,
     }
-    return single_times, times, moved, integrate, maintenance, saving
+    return single_times, times, moved, integrate, maintenance, counts
 
 
 def summarize(
@@ -147,7 +152,7 @@ def summarize(
     moved: list[bool],
     integrate: list[float],
     maintenance: list[float],
-    saving: dict[str, float],
+    counts: dict[str, float],
 ) -> dict[str, float]:
     ms = 1e3 * np.asarray(rolling)
     median = float(np.median(ms))
@@ -176,7 +181,7 @@ def summarize(
         else float("nan"),
         "integrate_total_s": float(sum(integrate)),
         "maintenance_total_s": float(sum(maintenance)),
-    } | saving
+    } | counts
 
 
 def iterate_runs(scans: Scans, args: argparse.Namespace) -> Iterator[dict[str, float]]:
@@ -251,6 +256,8 @@ def main() -> None:
     print(f"| chunks saved, save backlog peak, urgent saves | {med['saves_written']:.0f}, "
           f"{med['save_backlog_peak_mib']:.1f} MiB, {med['urgent_saves']:.0f} | |")  # fmt: skip
     print(f"| chunks the idle thread took out or merged | {med['idle_chunks']:.0f} | |")
+    print(f"| grid memory: rolling peak / single at the end | {med['rolling_grid_peak_mib']:.0f} / "
+          f"{med['single_grid_mib']:.0f} MiB | |")  # fmt: skip
     if args.json:
         args.json.write_text(
             json.dumps({"args": vars(args) | {"json": str(args.json)}, "runs": runs})

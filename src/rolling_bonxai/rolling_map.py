@@ -95,7 +95,7 @@ _TYPICAL_UPDATES = 31  # updates whose median time sets the maintenance budgets
 _EVICTION_SPREAD_SCANS = 8  # a transition's evictions are shared out over this many scans
 _EVICTION_SHARE = 0.25  # time for evictions per scan, as a share of the update time
 _COMPACT_FREE_SHARE = 0.25  # free rows, as a share of the blocks, that start a compaction
-_COMPACT_SLICE_BLOCKS = 1024  # blocks one compaction slice moves (about 2 MB, ~0.2 ms)
+_COMPACT_SLICE_BLOCKS = 1024  # blocks one compaction slice moves (2.3 MB of rows)
 _IDLE_POLL_S = 0.02  # idle thread: pause between looks at loads still in flight, seconds
 _FLUSH_ROUNDS = 3  # flush: rounds of saving chunks that loads from pending saves made dirty
 # Entries of the update's table of active chunks (any nonzero entry is active to the kernel).

@@ -202,3 +202,18 @@ def test_mapping_gives_the_same_cells_whether_rows_are_reused_or_appended() -> N
     (v0, l0), (v1, l1) = (m.cells() for m in maps)
     assert v0.shape[0] > 10_000
     assert as_dict(v0, l0) == as_dict(v1, l1)
+
+
+def test_shrinking_in_the_middle_of_a_compaction_finishes_it() -> None:
+    rng = np.random.default_rng(4)
+    grid = VoxelGrid(append_rows=True)
+    grid.set_cells(*random_cells(rng, 4000))
+    grid.remove_box(*box(-400, -100))
+    cells_before = as_dict(*grid.cells())
+    order = block_order(grid)
+    assert not grid.compact(50)  # under way
+    grid.shrink_to_fit()
+    assert_sound(grid)
+    assert grid.row_count == grid.block_count == grid._arrays.capacity
+    assert block_order(grid) == order and as_dict(*grid.cells()) == cells_before
+    assert grid._compaction.tolist() == [0, 0]  # the next pass starts from the first row

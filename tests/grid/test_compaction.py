@@ -158,30 +158,6 @@ def test_the_compiled_kernel_matches_its_python_source() -> None:
     assert np.array_equal(grids[0]._meta, grids[1]._meta)
 
 
-def test_a_scan_into_an_appending_grid_faults_rows_in_although_rows_are_free(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """Free rows are no room for an appending grid: a cold scan's new rows are faulted in."""
-    faulted: list[int] = []
-    faulting_ahead = VoxelGrid.faulting_ahead
-
-    def spy(grid: VoxelGrid, rows_ahead: int) -> Any:
-        faulted.append(rows_ahead)
-        return faulting_ahead(grid, rows_ahead)
-
-    monkeypatch.setattr(VoxelGrid, "faulting_ahead", spy)
-    rng = np.random.default_rng(8)
-    directions = rng.normal(size=(3000, 3))
-    points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
-    m = OccupancyMap(0.05, append_rows=True)
-    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
-    blocks = m.grid.block_count
-    m.grid.remove_box(np.full(3, -1000, np.int64), np.full(3, 1000, np.int64))
-    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
-    assert len(faulted) == 2
-    assert m.grid.block_count == blocks and m.grid.row_count == 2 * blocks
-
-
 def test_mapping_gives_the_same_cells_whether_rows_are_reused_or_appended() -> None:
     """Scans after removals: one map reuses rows, one appends and compacts in slices."""
     rng = np.random.default_rng(7)

@@ -150,10 +150,14 @@ def test_mapping_into_freed_rows_gives_the_cells_of_a_compacted_grid() -> None:
     assert np.array_equal(v0, v1) and np.array_equal(l0, l1)
 
 
+@pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
 def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, append: bool
 ) -> None:
-    """A scan into new space faults new rows in on a thread, unless free rows can hold it."""
+    """A scan into new space faults new rows in on a thread, unless free rows can hold it.
+
+    An appending grid's free rows hold no new block: it faults its new rows in again.
+    """
     faulted: list[int] = []
     faulting_ahead = VoxelGrid.faulting_ahead
 
@@ -165,12 +169,16 @@ def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
     rng = np.random.default_rng(8)
     directions = rng.normal(size=(3000, 3))
     points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
-    m = OccupancyMap(0.05)  # fine voxels: long rays, many blocks each
+    m = OccupancyMap(0.05, append_rows=append)  # fine voxels: long rays, many blocks each
     m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
     assert len(faulted) == 1  # a cold scan: new rows
     blocks = m.grid.block_count
     assert blocks > 2 * points.shape[0]  # more than the scan's estimate of new blocks
     m.grid.remove_box(np.full(3, -1000, np.int64), np.full(3, 1000, np.int64))
     m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
-    assert len(faulted) == 1  # the same blocks again, all in free rows: no thread
-    assert m.grid.block_count == blocks and m.grid.row_count == blocks
+    if append:  # the same blocks again, in new rows: a thread again
+        assert len(faulted) == 2
+        assert m.grid.block_count == blocks and m.grid.row_count == 2 * blocks
+    else:  # the same blocks again, all in free rows: no thread
+        assert len(faulted) == 1
+        assert m.grid.block_count == blocks and m.grid.row_count == blocks

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from rolling_bonxai import rolling_map
+from rolling_bonxai._idle import THREAD_NAME
 from rolling_bonxai.rolling_map import RollingOccupancyMap
 from tests._inject import assert_sound
 from tests.conftest import ring_scan, rolling_params
@@ -41,40 +43,47 @@ def test_a_deterministic_map_never_holds_more_free_rows_than_its_share(store_roo
 def test_a_compaction_is_spread_a_slice_per_scan_and_ends(
     store_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Without time to spare, each scan moves one slice; staying put, the compaction ends."""
+    """Without time to spare, a compaction takes several scans; staying put, it ends."""
     monkeypatch.setattr(rolling_map, "_COMPACT_SLICE_BLOCKS", 8)
     monkeypatch.setattr(rolling_map, "_EVICTION_SHARE", 0.0)  # no budget: one slice a scan
     with RollingOccupancyMap(rolling_params(store_root, overrides=NO_IDLE)) as rm:
         drive(rm, 12)
         grid = rm._map.grid
-        moves_left = []
+        scans = 0
         for _ in range(400):
             if not rm._compacting and not rm._evicting:
                 break
             origin = np.array([0.8 * 11, 0.05, 0.05])
             rm.insert_point_cloud(np.zeros((0, 3)), origin)  # stays in its chunk
-            moves_left.append(grid.row_count)
+            scans += 1
             assert_sound(grid)
         assert not rm._compacting
-        assert len(moves_left) > 3  # it took several scans
+        assert scans > 3
         assert grid.free_row_count <= rolling_map._COMPACT_FREE_SHARE * grid.block_count
 
 
 def test_the_idle_thread_ends_a_compaction_between_scans(
     store_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """A scan leaves a compaction under way; the idle thread moves its slices until it ends."""
     monkeypatch.setattr(rolling_map, "_COMPACT_SLICE_BLOCKS", 8)
     monkeypatch.setattr(rolling_map, "_EVICTION_SHARE", 0.0)
+    slices_by: list[str] = []  # the thread of each slice
+    compact_slice = RollingOccupancyMap._compact_slice
+
+    def spy(rm: RollingOccupancyMap) -> bool:
+        slices_by.append(threading.current_thread().name)
+        return compact_slice(rm)
+
+    monkeypatch.setattr(RollingOccupancyMap, "_compact_slice", spy)
     with RollingOccupancyMap(rolling_params(store_root)) as rm:
-        started = False
         for i in range(40):
             drive(rm, 1, start=0.8 * i)
-            if rm._compacting:
-                started = True
+            if THREAD_NAME in slices_by:
                 break
-        assert started
+        assert THREAD_NAME in slices_by
         deadline = time.monotonic() + 30
-        while rm._compacting and time.monotonic() < deadline:
+        while rm._compacting and time.monotonic() < deadline:  # no more scans
             time.sleep(0.01)
         assert not rm._compacting
         with rm._writing():

@@ -84,6 +84,29 @@ def test_compacting_keeps_every_cell_and_the_order_of_the_blocks(append: bool) -
     assert np.array_equal(cells_after[1], cells_before[1])
 
 
+@pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
+def test_a_new_block_in_the_row_of_a_removed_or_moved_one_starts_empty(append: bool) -> None:
+    """New blocks take free rows (reuse) or rows a compaction gave up (append) as zeros."""
+    rng = np.random.default_rng(7)
+    grid = VoxelGrid(append_rows=append)
+    grid.set_cells(*random_cells(rng, 3000))
+    rows = grid.row_count
+    assert np.count_nonzero(grid._arrays.logodds[:rows]) > 2000  # values the rows held
+    grid.remove_box(*box(-1000, 0))
+    if append:
+        assert grid.compact()
+    taken = rows - grid.block_count
+    assert taken > 100
+    far = np.zeros((taken, 3), np.int32)
+    far[:, 0] = 5000 + 8 * np.arange(taken)  # one cell in each of as many new blocks
+    grid.set_cells(far, np.full(taken, 7, np.int32))
+    assert_sound(grid)
+    assert grid.row_count == rows  # the new blocks took exactly those rows
+    new_rows = grid.copy_box(np.array([5000, -8, -8]), np.array([5000 + 8 * taken, 8, 8]))
+    assert new_rows.coords.shape[0] == taken
+    assert np.count_nonzero(new_rows.logodds) == taken and new_rows.logodds.max() == 7
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),

@@ -22,6 +22,12 @@ coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero. In app
 row goes on the stack (its next row is -1): new blocks always take the row after the last,
 next to the blocks created just before them, and ``compact_rows`` closes the gaps.
 
+Every row that holds no block (a free row, a row past the last one in use) is all zeros in
+``logodds``, ``mask``, ``touched`` and ``touched_scan``: a row is cleared when its block goes
+or moves away, so a new block needs no clearing. That spares a cold scan a 2 KiB write per
+new block, and its creating loop the code of that write, which made it slower even where
+it did not run (see benchmarks/README.md); the row of a removed block is cleared instead.
+
 Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
 Capacity is never grown inside a kernel: long kernels check before each step that the
 worst case fits, and otherwise return early with their progress so the caller can grow
@@ -96,17 +102,16 @@ def _find_block(table: np.ndarray, block_coords: np.ndarray, bx: Int, by: Int, b
 def _create_block(
     table: np.ndarray,
     block_coords: np.ndarray,
-    logodds: np.ndarray,
-    mask: np.ndarray,
-    touched: np.ndarray,
-    touched_scan: np.ndarray,
     meta: np.ndarray,
     slot: Int,
     bx: Int,
     by: Int,
     bz: Int,
 ) -> Int:
-    """Allocate an empty block in ``slot``, in the last freed row if any (capacity checked)."""
+    """Allocate an empty block in ``slot``, in the last freed row if any (capacity checked).
+
+    The row is all zeros already (see the module docstring).
+    """
     b = meta[META_FIRST_FREE]
     if b >= 0:
         meta[META_FIRST_FREE] = block_coords[b, 1]
@@ -121,12 +126,6 @@ def _create_block(
     block_coords[b, 0] = bx
     block_coords[b, 1] = by
     block_coords[b, 2] = bz
-    for w in range(MASK_WORDS):
-        mask[b, w] = 0
-        touched[b, w] = 0
-    for i in range(LEAF_CELLS):
-        logodds[b, i] = 0
-    touched_scan[b] = 0
     return b
 
 
@@ -134,10 +133,6 @@ def _create_block(
 def _get_or_create_block(
     table: np.ndarray,
     block_coords: np.ndarray,
-    logodds: np.ndarray,
-    mask: np.ndarray,
-    touched: np.ndarray,
-    touched_scan: np.ndarray,
     meta: np.ndarray,
     bx: Int,
     by: Int,
@@ -147,9 +142,7 @@ def _get_or_create_block(
     b = table[slot, 3]
     if b >= 0:
         return b
-    return _create_block(
-        table, block_coords, logodds, mask, touched, touched_scan, meta, slot, bx, by, bz
-    )
+    return _create_block(table, block_coords, meta, slot, bx, by, bz)
 
 
 @njit(cache=True, nogil=True)
@@ -186,13 +179,36 @@ def _table_remove_slot(table: np.ndarray, block_coords: np.ndarray, slot: Int) -
     table[hole, 3] = EMPTY_SLOT
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _clear_row(
+    logodds: np.ndarray, mask: np.ndarray, touched: np.ndarray, touched_scan: np.ndarray, b: Int
+) -> None:
+    """Zero row ``b`` of the arrays a new block must find empty."""
+    for i in range(LEAF_CELLS):
+        logodds[b, i] = 0
+    for w in range(MASK_WORDS):
+        mask[b, w] = 0
+        touched[b, w] = 0
+    touched_scan[b] = 0
+
+
 @njit(cache=True, nogil=True)
-def _free_block(table: np.ndarray, block_coords: np.ndarray, meta: np.ndarray, b: Int) -> None:
-    """Remove block ``b``, whose masks are empty, and free its row; no other row moves."""
+def _free_block(
+    table: np.ndarray,
+    block_coords: np.ndarray,
+    logodds: np.ndarray,
+    mask: np.ndarray,
+    touched: np.ndarray,
+    touched_scan: np.ndarray,
+    meta: np.ndarray,
+    b: Int,
+) -> None:
+    """Remove block ``b``, whose masks are empty, and free its row (cleared); no row moves."""
     slot = _find_slot(
         table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
     )
     _table_remove_slot(table, block_coords, slot)
+    _clear_row(logodds, mask, touched, touched_scan, b)
     block_coords[b, 0] = FREE_ROW
     block_coords[b, 2] = 0
     if meta[META_APPEND]:
@@ -248,8 +264,8 @@ def compact_rows(
                 for w in range(MASK_WORDS):
                     mask[dst, w] = mask[src, w]
                     touched[dst, w] = touched[src, w]
-                    mask[src, w] = 0
                 touched_scan[dst] = touched_scan[src]
+                _clear_row(logodds, mask, touched, touched_scan, src)
                 block_coords[src, 0] = FREE_ROW
                 block_coords[src, 1] = -1
                 block_coords[src, 2] = 0
@@ -525,10 +541,7 @@ def insert_scan(
                     dropped += 1
                     ray_todo[i] = RAY_CAST
                     continue
-            b = _get_or_create_block(
-                table, block_coords, logodds, mask, touched, touched_scan, meta,
-                x >> 3, y >> 3, z >> 3,
-            )  # fmt: skip
+            b = _get_or_create_block(table, block_coords, meta, x >> 3, y >> 3, z >> 3)
             if touched_scan[b] != scan_id:
                 _begin_block_scan(
                     b, scan_id, touched, endpoint_mask, touched_scan, scan_blocks, progress
@@ -739,10 +752,7 @@ def _mark_rays_range(
                     if block_inactive:
                         continue
                 if create:
-                    b = _get_or_create_block(
-                        table, block_coords, logodds, mask, target, target_scan, meta,
-                        bx, by, bz,
-                    )  # fmt: skip
+                    b = _get_or_create_block(table, block_coords, meta, bx, by, bz)
                 else:
                     b = _find_block(table, block_coords, bx, by, bz)
                     if b < 0:
@@ -872,10 +882,7 @@ def create_ray_blocks(
                 )
                 chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
             if c_active or not filtered:
-                _get_or_create_block(
-                    table, block_coords, logodds, mask, touched, touched_scan, meta,
-                    x >> 3, y >> 3, z >> 3,
-                )  # fmt: skip
+                _get_or_create_block(table, block_coords, meta, x >> 3, y >> 3, z >> 3)
             step = min(tx, min(ty, tz))
             if step >= n_steps:
                 break
@@ -1373,9 +1380,7 @@ def set_cells(
         x = np.int64(voxels[i, 0])
         y = np.int64(voxels[i, 1])
         z = np.int64(voxels[i, 2])
-        b = _get_or_create_block(
-            table, block_coords, logodds, mask, touched, touched_scan, meta, x >> 3, y >> 3, z >> 3
-        )
+        b = _get_or_create_block(table, block_coords, meta, x >> 3, y >> 3, z >> 3)
         ci = _cell_index(x, y, z)
         w = ci >> 6
         bit = np.uint64(1) << np.uint64(ci & 63)
@@ -1466,9 +1471,8 @@ def set_blocks(
         b = table[slot, 3]
         if b < 0:  # a new block: copy the row
             b = _create_block(
-                table, block_coords, logodds, mask, touched, touched_scan, meta,
-                slot, coords[j, 0], coords[j, 1], coords[j, 2],
-            )  # fmt: skip
+                table, block_coords, meta, slot, coords[j, 0], coords[j, 1], coords[j, 2]
+            )
             for i in range(LEAF_CELLS):
                 logodds[b, i] = values[j, i]
             for w in range(MASK_WORDS):
@@ -1661,7 +1665,7 @@ def take_box_ordered(
                 if word ^ taken:
                     any_left = True
         if remove and not any_left:
-            _free_block(table, block_coords, meta, b)
+            _free_block(table, block_coords, logodds, mask, touched, touched_scan, meta, b)
     return count
 
 
@@ -1816,7 +1820,7 @@ def remove_box(
                     continue
                 removed += _box_block_cells(mask, b, bx << 3, by << 3, bz << 3, box, True)
                 if not _mask_any(mask, b):
-                    _free_block(table, block_coords, meta, b)
+                    _free_block(table, block_coords, logodds, mask, touched, touched_scan, meta, b)
     meta[META_CELLS] -= removed
     return removed
 

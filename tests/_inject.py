@@ -95,7 +95,7 @@ def assert_sound(grid: VoxelGrid) -> None:
     """Array sizes agree, the hash table indexes exactly the used blocks, counts match.
 
     The free rows are exactly those on the free-row stack (none is, in append mode), and
-    every row without a block (free, or past the last in use) is all zeros.
+    every row a new block may take is all zeros.
     """
     arrays = grid._arrays
     capacities = {a.shape[0] for a in arrays[1:]}
@@ -120,6 +120,8 @@ def assert_sound(grid: VoxelGrid) -> None:
     assert not arrays.mask[sorted(free)].any(), "a free row has cells"
     bits = int(np.unpackbits(arrays.mask[:rows].view(np.uint8)).sum())
     assert bits == grid.cell_count
-    empty = sorted(free) + list(range(rows, arrays.capacity))
+    # New blocks take these rows as they are: free ones first (unless appending), then the
+    # rows past the last in use.
+    takeable = ([] if grid.appends_rows else sorted(free)) + list(range(rows, arrays.capacity))
     for name in ("logodds", "mask", "touched", "touched_scan"):
-        assert not getattr(arrays, name)[empty].any(), f"a row without a block has {name}"
+        assert not getattr(arrays, name)[takeable].any(), f"a row a new block may take has {name}"

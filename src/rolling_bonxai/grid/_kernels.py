@@ -22,11 +22,13 @@ coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero. In app
 row goes on the stack (its next row is -1): new blocks always take the row after the last,
 next to the blocks created just before them, and ``compact_rows`` closes the gaps.
 
-Every row that holds no block (a free row, a row past the last one in use) is all zeros in
-``logodds``, ``mask``, ``touched`` and ``touched_scan``: a row is cleared when its block goes
-or moves away, so a new block needs no clearing. That spares a cold scan a 2 KiB write per
-new block, and its creating loop the code of that write, which made it slower even where
-it did not run (see benchmarks/README.md); the row of a removed block is cleared instead.
+A new block's row is all zeros already (``logodds``, ``mask``, ``touched``, ``touched_scan``),
+so creating one writes nothing but its coordinate. That spares a cold scan a 2 KiB write
+per new block, and its creating loop the code of that write, which made it slower even
+where it did not run (see benchmarks/README.md). Rows past the last one in use are zeros:
+never written, or cleared by the compaction that gave them up. A free row has empty masks;
+it is cleared when freed where new blocks take free rows, and keeps its old log-odds in
+append mode, where only a compaction's move, which overwrites it whole, ever fills it.
 
 Kernels trust their inputs (dtypes, contiguity, capacity); ``voxel_grid.py`` checks them.
 Capacity is never grown inside a kernel: long kernels check before each step that the
@@ -203,12 +205,16 @@ def _free_block(
     meta: np.ndarray,
     b: Int,
 ) -> None:
-    """Remove block ``b``, whose masks are empty, and free its row (cleared); no row moves."""
+    """Remove block ``b``, whose masks are empty, and free its row; no other row moves.
+
+    The row is cleared where a new block may take it (not in append mode).
+    """
     slot = _find_slot(
         table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
     )
     _table_remove_slot(table, block_coords, slot)
-    _clear_row(logodds, mask, touched, touched_scan, b)
+    if not meta[META_APPEND]:
+        _clear_row(logodds, mask, touched, touched_scan, b)
     block_coords[b, 0] = FREE_ROW
     block_coords[b, 2] = 0
     if meta[META_APPEND]:
@@ -239,8 +245,8 @@ def compact_rows(
     cursor goes on. Between calls, cells may change and blocks may go, but a new block must
     not take a free row (append mode) and the rows must not be reordered. Returns True once
     the pass reaches the last row, with the cursor back at [0, 0]: the rows past the last
-    block are given up, the free-row stack is empty, and the only free rows left are those
-    freed below the cursor between calls.
+    block are cleared and given up, the free-row stack is empty, and the only free rows
+    left are those freed below the cursor between calls.
     """
     dst = cursor[0]
     src = cursor[1]
@@ -264,8 +270,8 @@ def compact_rows(
                 for w in range(MASK_WORDS):
                     mask[dst, w] = mask[src, w]
                     touched[dst, w] = touched[src, w]
+                    mask[src, w] = 0
                 touched_scan[dst] = touched_scan[src]
-                _clear_row(logodds, mask, touched, touched_scan, src)
                 block_coords[src, 0] = FREE_ROW
                 block_coords[src, 1] = -1
                 block_coords[src, 2] = 0
@@ -276,6 +282,8 @@ def compact_rows(
         cursor[0] = dst
         cursor[1] = src
         return False
+    for row in range(dst, end):  # moved away or free: one contiguous clear
+        _clear_row(logodds, mask, touched, touched_scan, row)
     meta[META_FREE_ROWS] -= end - dst
     meta[META_ROWS] = dst
     meta[META_FIRST_FREE] = -1

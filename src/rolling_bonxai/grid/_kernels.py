@@ -213,13 +213,12 @@ def _free_block(
         table, block_coords, block_coords[b, 0], block_coords[b, 1], block_coords[b, 2]
     )
     _table_remove_slot(table, block_coords, slot)
-    if not meta[META_APPEND]:
-        _clear_row(logodds, mask, touched, touched_scan, b)
     block_coords[b, 0] = FREE_ROW
     block_coords[b, 2] = 0
     if meta[META_APPEND]:
         block_coords[b, 1] = -1
     else:
+        _clear_row(logodds, mask, touched, touched_scan, b)
         block_coords[b, 1] = meta[META_FIRST_FREE]
         meta[META_FIRST_FREE] = b
     meta[META_FREE_ROWS] += 1

@@ -825,6 +825,12 @@ def _next_edge_step(
     return ((2 * moves - 1) * n_steps + 2 * d - 1) // (2 * d)
 
 
+# Blocks a block walk met lately, by hash (48 KiB): neighbouring rays cross the same blocks,
+# and a hit here skips a probe of the hash table, which is megabytes and rarely in cache.
+_SEEN_SLOTS = 4096
+_NO_BLOCK = np.int32(-(2**31))  # no block coordinate (a voxel coordinate >> 3) is this
+
+
 @njit(cache=True, nogil=True)
 def create_ray_blocks(
     table: np.ndarray,
@@ -849,7 +855,9 @@ def create_ray_blocks(
     Creates exactly the blocks, in exactly the order, that the serial pass of
     ``_mark_rays_range`` would (a ray's blocks in walk order, skipping voxels of inactive
     chunks), but walks from block edge to block edge (and chunk edge to chunk edge) instead
-    of voxel by voxel. Marks nothing: the rays stay ``RAY_CAST`` for a marking pass.
+    of voxel by voxel. Marks nothing: the rays stay ``RAY_CAST`` for a marking pass. A
+    block this call has already met is not looked up again while it stays in ``seen``
+    (blocks are only created during a call, never removed or moved).
 
     Returns:
         The ray it stopped at when the worst case of a ray did not fit the capacity (grow,
@@ -864,6 +872,7 @@ def create_ray_blocks(
     chi0 = chi1 = chi2 = np.int64(0)
     c_active = True
     n_end = endpoints.shape[0]
+    seen = np.full((_SEEN_SLOTS, 3), _NO_BLOCK, dtype=np.int32)  # exists, created or found
     for i in range(start, n_end):
         if ray_todo[i] == RAY_SKIP:
             continue
@@ -889,7 +898,13 @@ def create_ray_blocks(
                 )
                 chi0, chi1, chi2 = clo0 + chunk_n, clo1 + chunk_n, clo2 + chunk_n
             if c_active or not filtered:
-                _get_or_create_block(table, block_coords, meta, x >> 3, y >> 3, z >> 3)
+                bx, by, bz = x >> 3, y >> 3, z >> 3
+                h = _block_hash(bx, by, bz, _SEEN_SLOTS - 1)
+                if seen[h, 0] != bx or seen[h, 1] != by or seen[h, 2] != bz:
+                    _get_or_create_block(table, block_coords, meta, bx, by, bz)
+                    seen[h, 0] = bx
+                    seen[h, 1] = by
+                    seen[h, 2] = bz
             step = min(tx, min(ty, tz))
             if step >= n_steps:
                 break

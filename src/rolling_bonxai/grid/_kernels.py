@@ -828,7 +828,6 @@ def _next_edge_step(
 # Blocks a block walk met lately, by hash (48 KiB): neighbouring rays cross the same blocks,
 # and a hit here skips a probe of the hash table, which is megabytes and rarely in cache.
 _SEEN_SLOTS = 4096
-_NO_BLOCK = np.int32(-(2**31))  # no block coordinate (a voxel coordinate >> 3) is this
 
 
 @njit(cache=True, nogil=True)
@@ -872,7 +871,7 @@ def create_ray_blocks(
     chi0 = chi1 = chi2 = np.int64(0)
     c_active = True
     n_end = endpoints.shape[0]
-    seen = np.full((_SEEN_SLOTS, 3), _NO_BLOCK, dtype=np.int32)  # exists, created or found
+    seen = np.full((_SEEN_SLOTS, 3), FREE_ROW, dtype=np.int32)  # blocks met; FREE_ROW: none
     for i in range(start, n_end):
         if ray_todo[i] == RAY_SKIP:
             continue

@@ -331,20 +331,30 @@ def _ray_step(
     sz: Int,
     n_steps: Int,
 ) -> tuple[Any, Any, Any, Any, Any, Any]:
-    """One step of the original's integer ray walk (C §2.6): position and error terms."""
-    ex += dx
-    ey += dy
-    ez += dz
-    if 2 * ex >= n_steps:
-        x += sx
-        ex -= n_steps
-    if 2 * ey >= n_steps:
-        y += sy
-        ey -= n_steps
-    if 2 * ez >= n_steps:
-        z += sz
-        ez -= n_steps
-    return x, y, z, ex, ey, ez  # fmt: skip
+    """One step of the original's integer ray walk (C §2.6): position and error terms.
+
+    The original keeps an error ``e`` per axis, adds ``d`` each step and moves the axis
+    when ``2 e >= n`` (then ``e -= n``). Here each error term is ``2 e - n`` (it starts at
+    ``_ray_error_start``), so the test is its sign bit and the step needs no branch and no
+    compare: the same walk, with a shorter chain of dependent operations.
+    """
+    ex += 2 * dx
+    ey += 2 * dy
+    ez += 2 * dz
+    mx = ~(ex >> 63)  # all ones where the axis moves
+    my = ~(ey >> 63)
+    mz = ~(ez >> 63)
+    n2 = 2 * n_steps
+    return (
+        x + (sx & mx), y + (sy & my), z + (sz & mz),
+        ex - (n2 & mx), ey - (n2 & my), ez - (n2 & mz),
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_error_start(n_steps: Int) -> Any:
+    """Error term of every axis before the first ``_ray_step`` of a ray of ``n_steps``."""
+    return -np.int64(n_steps)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -720,9 +730,7 @@ def _mark_rays_range(
         x = ox
         y = oy
         z = oz
-        ex_err = np.int64(0)
-        ey_err = np.int64(0)
-        ez_err = np.int64(0)
+        ex_err = ey_err = ez_err = _ray_error_start(n_steps)
         cbx = np.int64(-(2**40))
         cby = cbz = np.int64(0)
         b: Int = -1
@@ -1530,9 +1538,7 @@ def ray_walk(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> Int:
     x = np.int64(a[0])
     y = np.int64(a[1])
     z = np.int64(a[2])
-    ex = np.int64(0)
-    ey = np.int64(0)
-    ez = np.int64(0)
+    ex = ey = ez = _ray_error_start(n_steps)
     for step in range(n_steps):
         if step > 0:
             x, y, z, ex, ey, ez = _ray_step(x, y, z, ex, ey, ez, dx, dy, dz, sx, sy, sz, n_steps)

@@ -42,6 +42,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 from numba import njit, prange
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 Int: TypeAlias = int | np.integer[Any]
 """Integer scalars: kernels are called with Python ints and numpy integers alike."""
@@ -425,21 +426,10 @@ def active_box(
     )
 
 
-_DEBRUIJN64 = np.array(
-    [
-        0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4,
-        62, 55, 59, 36, 53, 51, 43, 22, 45, 39, 33, 30, 24, 18, 12, 5,
-        63, 47, 56, 27, 60, 41, 37, 16, 54, 35, 52, 21, 44, 32, 23, 11,
-        46, 26, 40, 15, 34, 20, 31, 10, 25, 14, 19, 9, 13, 8, 7, 6,
-    ],
-    dtype=np.int64,
-)  # fmt: skip
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _lowest_bit_index(word: np.uint64) -> Int:
-    low = word & (~word + np.uint64(1))
-    return _DEBRUIJN64[(low * np.uint64(0x03F79D71B4CB0A89)) >> np.uint64(58)]
+    """Index of the lowest set bit of a non-zero ``word`` (one instruction: LLVM's cttz)."""
+    return trailing_zeros(word)
 
 
 @njit(cache=True, nogil=True)

@@ -795,19 +795,24 @@ def _segment_end(p: Int, block_end: Int, chunk_n: Int, chunk_offset: Int) -> Int
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _next_edge_step(
+def _axis_edge(
     p: Int, o: Int, s: Int, d: Int, n_steps: Int, chunk_n: Int, chunk_offset: Int
-) -> Int:
-    """First step of the ray walk at which one axis leaves the block (or chunk) of ``p``.
+) -> tuple[Any, Any, Any]:
+    """The next block (or chunk) edge of one axis of a ray, from voxel ``p``.
 
     The walk of ``_ray_step`` has a closed form: after ``t`` steps an axis with offset
     ``d`` (of ``n_steps`` on the major axis) has moved ``floor((2 t d + n) / 2n)`` voxels,
-    so the axis first reaches ``K`` voxels from the origin ``o`` at step
-    ``ceil((2K - 1) n / 2d)``. ``chunk_n > 0`` adds the chunk edges (offset ``chunk_offset``)
-    to the block edges. Returns ``n_steps`` when the axis never moves again.
+    at most one a step, so it first reaches ``m`` voxels from the origin ``o`` at step
+    ``t = ceil((2m - 1) n / 2d)``, and is then at ``o + s m``. ``chunk_n > 0`` adds the
+    chunk edges (offset ``chunk_offset``) to the block edges.
+
+    Returns:
+        (``m``: voxels from the origin to the first voxel past the edge; ``t``, or
+        ``n_steps`` when the axis never gets there; ``2d t - (2m - 1) n``, the remainder
+        ``_axis_next_block_edge`` carries on).
     """
     if d == 0:
-        return n_steps
+        return np.int64(0), n_steps, np.int64(0)
     if s > 0:
         edge = ((p >> 3) + 1) << 3
         if chunk_n > 0:
@@ -819,8 +824,39 @@ def _next_edge_step(
             edge = max(edge, ((p + chunk_offset) // chunk_n) * chunk_n - chunk_offset)
         moves = o - (edge - 1)
     if moves > d:
-        return n_steps
-    return ((2 * moves - 1) * n_steps + 2 * d - 1) // (2 * d)
+        return moves, n_steps, np.int64(0)
+    reach = (2 * moves - 1) * n_steps
+    t = (reach + 2 * d - 1) // (2 * d)
+    return moves, t, 2 * d * t - reach
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _axis_next_block_edge(
+    moves: Int, t: Int, rest: Int, d: Int, n_steps: Int, q: Int, r: Int
+) -> tuple[Any, Any, Any]:
+    """``_axis_edge`` for the block edge 8 voxels past the one at ``moves``, without a division.
+
+    ``(q, r) = divmod(16 n, 2d)``, once per ray: 8 more voxels take ``16 n / 2d`` more
+    steps, so ``t`` grows by ``q``, or ``q + 1`` where the remainder borrows.
+    """
+    moves += 8
+    if moves > d:
+        return moves, n_steps, rest
+    t += q
+    rest -= r
+    if rest < 0:
+        t += 1
+        rest += 2 * d
+    return moves, t, rest
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_edge_stride(d: Int, n_steps: Int) -> tuple[Any, Any]:
+    """``divmod(16 n, 2d)`` for ``_axis_next_block_edge`` (zeros for an axis that never moves)."""
+    if d == 0:
+        return np.int64(0), np.int64(0)
+    q = (16 * n_steps) // (2 * d)
+    return q, 16 * n_steps - 2 * d * q
 
 
 # Blocks a block walk met lately, by hash (48 KiB): neighbouring rays cross the same blocks,
@@ -881,9 +917,12 @@ def create_ray_blocks(
         x = ox
         y = oy
         z = oz
-        tx = _next_edge_step(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
-        ty = _next_edge_step(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
-        tz = _next_edge_step(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+        mx, tx, rx = _axis_edge(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+        my, ty, ry = _axis_edge(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+        mz, tz, rz = _axis_edge(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+        qx, px = _block_edge_stride(dx, n_steps)
+        qy, py = _block_edge_stride(dy, n_steps)
+        qz, pz = _block_edge_stride(dz, n_steps)
         step: Int = 0
         while step < n_steps:
             # Voxels step .. min(tx, ty, tz) - 1 share one block and one chunk.
@@ -905,15 +944,26 @@ def create_ray_blocks(
             step = min(tx, min(ty, tz))
             if step >= n_steps:
                 break
+            # An axis at its edge step moves into the next block (or chunk); with block
+            # edges only, the one after is 8 voxels on, found without a division.
             if tx == step:
-                x = ox + sx * ((2 * step * dx + n_steps) // (2 * n_steps))
-                tx = _next_edge_step(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+                x = ox + sx * mx
+                if edge_n:
+                    mx, tx, rx = _axis_edge(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+                else:
+                    mx, tx, rx = _axis_next_block_edge(mx, tx, rx, dx, n_steps, qx, px)
             if ty == step:
-                y = oy + sy * ((2 * step * dy + n_steps) // (2 * n_steps))
-                ty = _next_edge_step(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+                y = oy + sy * my
+                if edge_n:
+                    my, ty, ry = _axis_edge(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+                else:
+                    my, ty, ry = _axis_next_block_edge(my, ty, ry, dy, n_steps, qy, py)
             if tz == step:
-                z = oz + sz * ((2 * step * dz + n_steps) // (2 * n_steps))
-                tz = _next_edge_step(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+                z = oz + sz * mz
+                if edge_n:
+                    mz, tz, rz = _axis_edge(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+                else:
+                    mz, tz, rz = _axis_next_block_edge(mz, tz, rz, dz, n_steps, qz, pz)
     return n_end
 
 

@@ -182,3 +182,33 @@ def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
     else:  # the same blocks again, all in free rows: no thread
         assert len(faulted) == 1
         assert m.grid.block_count == blocks and m.grid.row_count == blocks
+
+
+def test_the_faulting_thread_expects_as_many_new_blocks_as_the_last_block_walk_made(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A grid expects of a scan's block walk what its last walk made per ray, not a constant.
+
+    A drive's scans wait on a few new blocks each (about 0.03 per waiting ray), a first scan
+    on thousands: only the second is worth the faulting thread's start and join.
+    """
+    faulted: list[int] = []
+    faulting_ahead = VoxelGrid.faulting_ahead
+
+    def spy(grid: VoxelGrid, rows_ahead: int) -> Any:
+        faulted.append(rows_ahead)
+        return faulting_ahead(grid, rows_ahead)
+
+    monkeypatch.setattr(VoxelGrid, "faulting_ahead", spy)
+    rng = np.random.default_rng(8)
+    directions = rng.normal(size=(3000, 3))
+    points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    m = OccupancyMap(0.05, append_rows=True)
+    m.grid.walk_blocks_per_ray = 0.01  # as if the last walks had made few blocks per ray
+    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
+    assert faulted == []  # a cold scan, but the grid expected a few new blocks: no thread
+    per_ray = m.grid.walk_blocks_per_ray
+    assert per_ray is not None and per_ray > 2.0  # what this walk made
+    m.grid.remove_box(np.full(3, -1000, np.int64), np.full(3, 1000, np.int64))
+    m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)  # the same blocks in new rows
+    assert len(faulted) == 1

@@ -31,8 +31,10 @@ __all__ = [
 
 _INT32_LIMIT = 2.0**31
 _PARALLEL_MIN_RAYS = 1024  # below this, marking rays on two threads does not pay
-_PREFAULT_ROWS_PER_RAY = 2  # the cold street scan makes 2.1 new blocks per ray
-_PREFAULT_MIN_ROWS = 512  # fewer new rows expected (256 rays): not worth a faulting thread
+_PREFAULT_ROWS_PER_RAY = 2.0  # before a grid's first block walk: a cold street scan makes 2.1
+# The faulting thread's start and join cost the mapping thread about 1 ms here (waking an
+# idle vCPU), what faulting ~1,000 rows in costs: below this many new rows it does not pay.
+_PREFAULT_MIN_ROWS = 4096
 _PREFAULT_MAX_ROWS = 8192  # resident rows beyond the blocks in use: at most ~19 MB
 
 
@@ -355,13 +357,18 @@ def _create_missing_blocks(
 
     Many new blocks (a first scan, a scan into unmapped space) mean many first writes of
     fresh memory: a second thread faults their pages in meanwhile. The rows of removed
-    blocks are resident already and, unless the grid appends rows, are taken first.
+    blocks are resident already and, unless the grid appends rows, are taken first. How
+    many blocks to expect per waiting ray is what the grid's last walk made (a drive's
+    scans wait on far fewer new blocks than a first scan).
     """
     waiting = int(np.count_nonzero(ray_todo))
-    new_rows = _PREFAULT_ROWS_PER_RAY * waiting - grid.reusable_row_count
+    per_ray = grid.walk_blocks_per_ray
+    expected = (_PREFAULT_ROWS_PER_RAY if per_ray is None else per_ray) * waiting
+    new_rows = int(expected) - grid.reusable_row_count
     faulting: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
     if new_rows >= _PREFAULT_MIN_ROWS:
         faulting = grid.faulting_ahead(min(_PREFAULT_MAX_ROWS, new_rows))
+    blocks_before = grid.block_count
     start = 0
     with faulting:
         while True:
@@ -370,8 +377,9 @@ def _create_missing_blocks(
                 *arrays, endpoints, scan.origin, ray_todo, start, n, offset, active, lut_lo, box
             ))  # fmt: skip
             if start >= endpoints.shape[0]:
-                return
+                break
             grid.grow(_blocks_wanted(scan, start))
+    grid.walk_blocks_per_ray = (grid.block_count - blocks_before) / waiting
 
 
 def _unfiltered_box(

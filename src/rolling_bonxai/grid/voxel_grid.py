@@ -150,7 +150,7 @@ class VoxelGrid:
     the gaps with :meth:`compact`, a slice at a time.
     """
 
-    __slots__ = ("_compaction", "_meta", "_storage")
+    __slots__ = ("_compaction", "_meta", "_storage", "walk_blocks_per_ray")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS, *, append_rows: bool = False) -> None:
         capacity = max(8, int(initial_blocks))
@@ -177,6 +177,9 @@ class VoxelGrid:
         self._meta[k.META_FIRST_FREE] = -1
         self._meta[k.META_APPEND] = int(append_rows)
         self._compaction = np.zeros(2, dtype=np.int64)  # compact_rows's cursor
+        # Blocks the last block walk of a scan created per ray it walked (None before one):
+        # what ``scan.apply_scan`` expects of the next, to decide on a faulting thread.
+        self.walk_blocks_per_ray: float | None = None
 
     @property
     def _arrays(self) -> _GridArrays:

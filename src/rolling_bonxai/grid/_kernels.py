@@ -428,7 +428,7 @@ def active_box(
 
 @njit(cache=True, nogil=True, inline="always")
 def _lowest_bit_index(word: np.uint64) -> Int:
-    """Index of the lowest set bit of a non-zero ``word`` (one instruction: LLVM's cttz)."""
+    """Index of the lowest set bit of a non-zero ``word`` (LLVM's cttz: one instruction)."""
     return trailing_zeros(word)
 
 

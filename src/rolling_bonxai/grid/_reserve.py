@@ -8,10 +8,12 @@ untouched pages read as zeros and are not resident, so a reservation far larger 
 grid costs address space only. A growth inside the reservation is a longer view of the same
 memory and copies nothing.
 
-The mapping does not ask for transparent huge pages (``MADV_HUGEPAGE``). Where the kernel
-compacts memory for madvised regions on a fault (``defrag`` = ``madvise``, the usual
-setting) a first write could stall for milliseconds; on the real building data that made
-the scans that wrote new blocks up to 3x slower than 4 KiB pages (see benchmarks/README.md).
+The mapping does not ask for transparent huge pages (``MADV_HUGEPAGE``). A huge page costs
+its first write a 2 MiB fault: cheap where the kernel has such pages at hand, slow where it
+must compact memory or, in a VM that hands free memory back to its host (free page
+reporting), where the host must back the page again. On the VMs we measured, the scans
+that wrote new blocks were up to 3x slower with them, and the first cold street insert of
+a process 2-3x slower (see benchmarks/README.md, fourteenth round).
 
 Where a mapping cannot be made (no ``mmap``, strict overcommit refusing the size),
 ``reserve`` returns None and the caller grows by copying, as small grids always do.

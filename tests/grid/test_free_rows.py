@@ -150,14 +150,8 @@ def test_mapping_into_freed_rows_gives_the_cells_of_a_compacted_grid() -> None:
     assert np.array_equal(v0, v1) and np.array_equal(l0, l1)
 
 
-@pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
-def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
-    monkeypatch: pytest.MonkeyPatch, append: bool
-) -> None:
-    """A scan into new space faults new rows in on a thread, unless free rows can hold it.
-
-    An appending grid's free rows hold no new block: it faults its new rows in again.
-    """
+def _spy_on_faulting_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The ``rows_ahead`` of every faulting thread a grid starts from now on."""
     faulted: list[int] = []
     faulting_ahead = VoxelGrid.faulting_ahead
 
@@ -166,9 +160,25 @@ def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
         return faulting_ahead(grid, rows_ahead)
 
     monkeypatch.setattr(VoxelGrid, "faulting_ahead", spy)
-    rng = np.random.default_rng(8)
-    directions = rng.normal(size=(3000, 3))
-    points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    return faulted
+
+
+def _sphere_scan() -> np.ndarray:
+    """(3000, 3) points 7.5 m around the origin: at 5 cm, long rays of many blocks each."""
+    directions = np.random.default_rng(8).normal(size=(3000, 3))
+    return 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+
+
+@pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
+def test_new_space_faults_rows_in_ahead_only_past_the_free_rows(
+    monkeypatch: pytest.MonkeyPatch, append: bool
+) -> None:
+    """A scan into new space faults new rows in on a thread, unless free rows can hold it.
+
+    An appending grid's free rows hold no new block: it faults its new rows in again.
+    """
+    faulted = _spy_on_faulting_threads(monkeypatch)
+    points = _sphere_scan()
     m = OccupancyMap(0.05, append_rows=append)  # fine voxels: long rays, many blocks each
     m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)
     assert len(faulted) == 1  # a cold scan: new rows
@@ -192,17 +202,8 @@ def test_the_faulting_thread_expects_as_many_new_blocks_as_the_last_block_walk_m
     A drive's scans wait on a few new blocks each (about 0.03 per waiting ray), a first scan
     on thousands: only the second is worth the faulting thread's start and join.
     """
-    faulted: list[int] = []
-    faulting_ahead = VoxelGrid.faulting_ahead
-
-    def spy(grid: VoxelGrid, rows_ahead: int) -> Any:
-        faulted.append(rows_ahead)
-        return faulting_ahead(grid, rows_ahead)
-
-    monkeypatch.setattr(VoxelGrid, "faulting_ahead", spy)
-    rng = np.random.default_rng(8)
-    directions = rng.normal(size=(3000, 3))
-    points = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    faulted = _spy_on_faulting_threads(monkeypatch)
+    points = _sphere_scan()
     m = OccupancyMap(0.05, append_rows=True)
     m.grid.walk_blocks_per_ray = 0.01  # as if the last walks had made few blocks per ray
     m.insert_point_cloud(points, (0.05, 0.05, 0.05), 8.0)

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from rolling_bonxai.grid import _kernels as k
 from rolling_bonxai.grid.occupancy import OccupancyMap
@@ -163,10 +164,11 @@ def _spy_on_faulting_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     return faulted
 
 
-def _sphere_scan() -> np.ndarray:
+def _sphere_scan() -> NDArray[np.float64]:
     """(3000, 3) points 7.5 m around the origin: at 5 cm, long rays of many blocks each."""
     directions = np.random.default_rng(8).normal(size=(3000, 3))
-    return 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    points: NDArray[np.float64] = 7.5 * directions / np.linalg.norm(directions, axis=1)[:, None]
+    return points
 
 
 @pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])

@@ -429,7 +429,7 @@ def active_box(
 @njit(cache=True, nogil=True, inline="always")
 def _lowest_bit_index(word: np.uint64) -> Int:
     """Index of the lowest set bit of a non-zero ``word`` (LLVM's cttz: one instruction)."""
-    return trailing_zeros(word)
+    return trailing_zeros(word)  # type: ignore[call-arg]  # a numba intrinsic, typed by numba
 
 
 @njit(cache=True, nogil=True)

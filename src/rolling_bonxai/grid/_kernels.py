@@ -859,6 +859,29 @@ def _block_edge_stride(d: Int, n_steps: Int) -> tuple[Any, Any]:
     return q, 16 * n_steps - 2 * d * q
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _axis_cross(
+    o: Int,
+    s: Int,
+    d: Int,
+    n_steps: Int,
+    edge: tuple[Any, Any, Any],
+    stride: tuple[Any, Any],
+    chunk_n: Int,
+    chunk_offset: Int,
+) -> tuple[Any, tuple[Any, Any, Any]]:
+    """At the step an axis reaches its ``edge`` (``_axis_edge``): its voxel, its next edge.
+
+    The axis is then exactly ``m`` voxels from the origin. With block edges only
+    (``chunk_n`` 0) the next edge is 8 voxels on and found without a division.
+    """
+    moves, t, rest = edge
+    p = o + s * moves
+    if chunk_n:
+        return p, _axis_edge(p, o, s, d, n_steps, chunk_n, chunk_offset)
+    return p, _axis_next_block_edge(moves, t, rest, d, n_steps, stride[0], stride[1])
+
+
 # Blocks a block walk met lately, by hash (48 KiB): neighbouring rays cross the same blocks,
 # and a hit here skips a probe of the hash table, which is megabytes and rarely in cache.
 _SEEN_SLOTS = 4096
@@ -917,15 +940,15 @@ def create_ray_blocks(
         x = ox
         y = oy
         z = oz
-        mx, tx, rx = _axis_edge(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
-        my, ty, ry = _axis_edge(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
-        mz, tz, rz = _axis_edge(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
-        qx, px = _block_edge_stride(dx, n_steps)
-        qy, py = _block_edge_stride(dy, n_steps)
-        qz, pz = _block_edge_stride(dz, n_steps)
+        edge_x = _axis_edge(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
+        edge_y = _axis_edge(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
+        edge_z = _axis_edge(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
+        stride_x = _block_edge_stride(dx, n_steps)
+        stride_y = _block_edge_stride(dy, n_steps)
+        stride_z = _block_edge_stride(dz, n_steps)
         step: Int = 0
         while step < n_steps:
-            # Voxels step .. min(tx, ty, tz) - 1 share one block and one chunk.
+            # Voxels up to the next edge step of any axis share one block and one chunk.
             if filtered and (
                 x < clo0 or x >= chi0 or y < clo1 or y >= chi1 or z < clo2 or z >= chi2
             ):
@@ -941,29 +964,15 @@ def create_ray_blocks(
                     seen[h, 0] = bx
                     seen[h, 1] = by
                     seen[h, 2] = bz
-            step = min(tx, min(ty, tz))
+            step = min(edge_x[1], min(edge_y[1], edge_z[1]))
             if step >= n_steps:
                 break
-            # An axis at its edge step moves into the next block (or chunk); with block
-            # edges only, the one after is 8 voxels on, found without a division.
-            if tx == step:
-                x = ox + sx * mx
-                if edge_n:
-                    mx, tx, rx = _axis_edge(x, ox, sx, dx, n_steps, edge_n, chunk_offset)
-                else:
-                    mx, tx, rx = _axis_next_block_edge(mx, tx, rx, dx, n_steps, qx, px)
-            if ty == step:
-                y = oy + sy * my
-                if edge_n:
-                    my, ty, ry = _axis_edge(y, oy, sy, dy, n_steps, edge_n, chunk_offset)
-                else:
-                    my, ty, ry = _axis_next_block_edge(my, ty, ry, dy, n_steps, qy, py)
-            if tz == step:
-                z = oz + sz * mz
-                if edge_n:
-                    mz, tz, rz = _axis_edge(z, oz, sz, dz, n_steps, edge_n, chunk_offset)
-                else:
-                    mz, tz, rz = _axis_next_block_edge(mz, tz, rz, dz, n_steps, qz, pz)
+            if edge_x[1] == step:
+                x, edge_x = _axis_cross(ox, sx, dx, n_steps, edge_x, stride_x, edge_n, chunk_offset)
+            if edge_y[1] == step:
+                y, edge_y = _axis_cross(oy, sy, dy, n_steps, edge_y, stride_y, edge_n, chunk_offset)
+            if edge_z[1] == step:
+                z, edge_z = _axis_cross(oz, sz, dz, n_steps, edge_z, stride_z, edge_n, chunk_offset)
     return n_end
 
 

@@ -1,4 +1,5 @@
-"""Append mode and compaction: new blocks take new rows; ``compact`` closes the gaps in order."""
+"""Append mode and compaction: new blocks take new rows; ``compact`` fills the gaps with the
+last blocks, in their order."""
 
 from __future__ import annotations
 
@@ -36,6 +37,20 @@ def block_order(grid: VoxelGrid) -> list[tuple[int, int, int]]:
     return [(int(c[0]), int(c[1]), int(c[2])) for c in coords if c[0] != k.FREE_ROW]
 
 
+def rows_of(grid: VoxelGrid) -> list[tuple[int, int, int] | None]:
+    """Every row's block coordinate, None for a free row."""
+    coords = grid._arrays.block_coords[: grid.row_count]
+    return [None if c[0] == k.FREE_ROW else (int(c[0]), int(c[1]), int(c[2])) for c in coords]
+
+
+def compacted(rows: list[tuple[int, int, int] | None]) -> list[tuple[int, int, int]]:
+    """The rows one whole pass leaves: below the block count, blocks stay and the free rows
+    take the blocks above it, in order."""
+    boundary = sum(row is not None for row in rows)
+    movers = iter([row for row in rows[boundary:] if row is not None])
+    return [row if row is not None else next(movers) for row in rows[:boundary]]
+
+
 def box(lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array([lo, -1000, -1000], np.int64), np.array([hi, 1000, 1000], np.int64)
 
@@ -66,22 +81,25 @@ def test_a_grid_reusing_rows_refuses_a_sliced_compaction() -> None:
 
 
 @pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
-def test_compacting_keeps_every_cell_and_the_order_of_the_blocks(append: bool) -> None:
+def test_compacting_keeps_every_cell_and_moves_only_the_blocks_above_the_count(
+    append: bool,
+) -> None:
+    """A pass moves one block per free row below the block count: the last ones, in order."""
     rng = np.random.default_rng(2)
     grid = VoxelGrid(append_rows=append)
     grid.set_cells(*random_cells(rng, 4000))
     grid.remove_box(*box(-200, 0))
     grid.remove_box(*box(150, 250))
-    cells_before = grid.cells()
-    order_before = block_order(grid)
+    cells_before = as_dict(*grid.cells())
+    rows_before = rows_of(grid)
     assert grid.free_row_count > 500
     assert grid.compact()
     assert_sound(grid)
     assert grid.row_count == grid.block_count and grid.free_row_count == 0
-    assert block_order(grid) == order_before
-    cells_after = grid.cells()
-    assert np.array_equal(cells_after[0], cells_before[0])
-    assert np.array_equal(cells_after[1], cells_before[1])
+    assert rows_of(grid) == compacted(rows_before)
+    moved = sum(a != b for a, b in zip(rows_before, rows_of(grid), strict=False))
+    assert moved == rows_before[: grid.block_count].count(None)  # one move per free row
+    assert as_dict(*grid.cells()) == cells_before
 
 
 @pytest.mark.parametrize("append", [False, True], ids=["reuse", "append"])
@@ -116,7 +134,7 @@ def test_a_new_block_in_the_row_of_a_removed_or_moved_one_starts_empty(append: b
 def test_a_compaction_in_slices_survives_changes_between_the_slices(
     seed: int, slice_blocks: int, steps: list[str]
 ) -> None:
-    """Whatever happens between slices, the grid stays whole and ends compact and in order."""
+    """Whatever happens between slices, the grid stays whole and ends compact."""
     rng = np.random.default_rng(seed)
     grid = VoxelGrid(append_rows=True)
     expected: Cells = {}
@@ -149,12 +167,11 @@ def test_a_compaction_in_slices_survives_changes_between_the_slices(
         voxels = np.array(list(expected), np.int32).reshape(-1, 3)
         got, exists = grid.lookup(voxels)
         assert exists.all() and got.tolist() == list(expected.values())
-    order = block_order(grid)
     while grid.free_row_count:  # a pass leaves the rows freed behind it to the next
         while not grid.compact(slice_blocks):
             pass
         assert_sound(grid)
-    assert grid.row_count == grid.block_count and block_order(grid) == order
+    assert grid.row_count == grid.block_count
     assert as_dict(*grid.cells()) == expected
 
 
@@ -165,7 +182,7 @@ def test_the_compiled_kernel_matches_its_python_source() -> None:
     for grid in grids:
         grid.set_cells(voxels, values)
         grid.remove_box(*box(-100, 100))
-    cursors = [np.zeros(2, np.int64), np.zeros(2, np.int64)]
+    cursors = [np.zeros(3, np.int64), np.zeros(3, np.int64)]
     kernels: list[Any] = [k.compact_rows, k.compact_rows.py_func]
     while True:
         done = [
@@ -195,7 +212,7 @@ def test_mapping_gives_the_same_cells_whether_rows_are_reused_or_appended() -> N
             m.insert_point_cloud(points, origin, 8.0)
             m.grid.remove_box(np.array([-200, -200, -200]), np.array([step * 7, 200, 200]))
         had_free = maps[1].grid.free_row_count > 0
-        finished += had_free and maps[1].grid.compact(500)  # a slice a scan, as a rolling map
+        finished += had_free and maps[1].grid.compact(200)  # a slice a scan, as a rolling map
         assert_sound(maps[1].grid)
     assert finished > 0 and maps[1].grid.free_row_count > 0  # some closed, more since
     (v0, l0), (v1, l1) = (m.cells() for m in maps)
@@ -209,10 +226,11 @@ def test_shrinking_in_the_middle_of_a_compaction_finishes_it() -> None:
     grid.set_cells(*random_cells(rng, 4000))
     grid.remove_box(*box(-400, -100))
     cells_before = as_dict(*grid.cells())
-    order = block_order(grid)
+    rows_before = rows_of(grid)
     assert not grid.compact(50)  # under way
     grid.shrink_to_fit()
     assert_sound(grid)
     assert grid.row_count == grid.block_count == grid._arrays.capacity
-    assert block_order(grid) == order and as_dict(*grid.cells()) == cells_before
-    assert grid._compaction.tolist() == [0, 0]  # the next pass starts from the first row
+    assert rows_of(grid) == compacted(rows_before)  # the same as one uninterrupted pass
+    assert as_dict(*grid.cells()) == cells_before
+    assert grid._compaction.tolist() == [0, 0, 0]  # the next pass starts afresh

@@ -20,7 +20,7 @@ place (nothing moves): the row's coordinate becomes ``(FREE_ROW, next free row o
 a stack of free rows that new blocks take first, so a free row never matches a lookup (block
 coordinates of int32 voxels lie in [-2^28, 2^28)) and its masks are zero. In append mode no
 row goes on the stack (its next row is -1): new blocks always take the row after the last,
-next to the blocks created just before them, and ``compact_rows`` closes the gaps.
+next to the blocks created just before them, and ``compact_rows`` fills the gaps.
 
 A new block's row is all zeros already (``logodds``, ``mask``, ``touched``, ``touched_scan``),
 so creating one writes nothing but its coordinate. That spares a cold scan a 2 KiB write
@@ -237,58 +237,71 @@ def compact_rows(
     cursor: np.ndarray,
     max_moves: Int,
 ) -> bool:
-    """Slide blocks down over the free rows below them, keeping their order; resumable.
+    """Fill the free rows below the boundary with the blocks above it, in order; resumable.
 
-    ``cursor`` is int64 (2,): [next row to fill, next row to read], [0, 0] to begin; the
-    rows between the two are free. Moves at most ``max_moves`` blocks, then returns False;
-    the table, counts and masks are right after every call, and a later call with the same
-    cursor goes on. Between calls, cells may change and blocks may go, but a new block must
-    not take a free row (append mode) and the rows must not be reordered. Returns True once
-    the pass reaches the last row, with the cursor back at [0, 0]: the rows past the last
-    block are cleared and given up, the free-row stack is empty, and the only free rows
-    left are those freed below the cursor between calls.
+    The boundary is the block count when a pass begins: the blocks above it, in their row
+    order, move into the free rows below it, in theirs. Each move closes one free row, so
+    a pass moves as many blocks as there were free rows below the boundary (sliding every
+    block above the first free row down moved them all).
+
+    ``cursor`` is int64 (3,): [next row to fill, next row to read, boundary], zeros to
+    begin. Moves at most ``max_moves`` blocks, then returns False; the table, counts and
+    masks are right after every call, and a later call with the same cursor goes on.
+    Between calls, cells may change, blocks may go and new blocks may be appended, but a
+    new block must not take a free row (append mode). Returns True once no free row below
+    the boundary or no block above it is left, with the cursor back at zeros: the free
+    rows past the last block are cleared and given up, and the free-row stack is empty.
     """
+    if cursor[2] == 0:
+        cursor[2] = meta[META_ROWS] - meta[META_FREE_ROWS]
+        cursor[0] = 0
+        cursor[1] = cursor[2]
+    boundary = cursor[2]
     dst = cursor[0]
     src = cursor[1]
     end = meta[META_ROWS]
     moves = 0
-    while src < end and moves < max_moves:
-        if block_coords[src, 0] != FREE_ROW:
-            if src != dst:
-                slot = _find_slot(
-                    table,
-                    block_coords,
-                    block_coords[src, 0],
-                    block_coords[src, 1],
-                    block_coords[src, 2],
-                )
-                table[slot, 3] = dst
-                for a in range(3):
-                    block_coords[dst, a] = block_coords[src, a]
-                for i in range(LEAF_CELLS):
-                    logodds[dst, i] = logodds[src, i]
-                for w in range(MASK_WORDS):
-                    mask[dst, w] = mask[src, w]
-                    touched[dst, w] = touched[src, w]
-                    mask[src, w] = 0
-                touched_scan[dst] = touched_scan[src]
-                block_coords[src, 0] = FREE_ROW
-                block_coords[src, 1] = -1
-                block_coords[src, 2] = 0
-                moves += 1
+    while True:
+        while dst < boundary and block_coords[dst, 0] != FREE_ROW:
             dst += 1
+        while src < end and block_coords[src, 0] == FREE_ROW:
+            src += 1
+        if dst >= boundary or src >= end:
+            break
+        if moves >= max_moves:
+            cursor[0] = dst
+            cursor[1] = src
+            return False
+        slot = _find_slot(
+            table, block_coords, block_coords[src, 0], block_coords[src, 1], block_coords[src, 2]
+        )
+        table[slot, 3] = dst
+        for a in range(3):
+            block_coords[dst, a] = block_coords[src, a]
+        for i in range(LEAF_CELLS):
+            logodds[dst, i] = logodds[src, i]
+        for w in range(MASK_WORDS):
+            mask[dst, w] = mask[src, w]
+            touched[dst, w] = touched[src, w]
+            mask[src, w] = 0
+        touched_scan[dst] = touched_scan[src]
+        block_coords[src, 0] = FREE_ROW
+        block_coords[src, 1] = -1
+        block_coords[src, 2] = 0
+        moves += 1
+        dst += 1
         src += 1
-    if src < end:
-        cursor[0] = dst
-        cursor[1] = src
-        return False
-    for row in range(dst, end):  # moved away or free: one contiguous clear
+    last = end
+    while last > 0 and block_coords[last - 1, 0] == FREE_ROW:
+        last -= 1
+    for row in range(last, end):  # moved away or free: one contiguous clear
         _clear_row(logodds, mask, touched, touched_scan, row)
-    meta[META_FREE_ROWS] -= end - dst
-    meta[META_ROWS] = dst
+    meta[META_FREE_ROWS] -= end - last
+    meta[META_ROWS] = last
     meta[META_FIRST_FREE] = -1
     cursor[0] = 0
     cursor[1] = 0
+    cursor[2] = 0
     return True
 
 

@@ -176,7 +176,7 @@ class VoxelGrid:
         self._meta = np.zeros(k.META_SIZE, dtype=np.int64)
         self._meta[k.META_FIRST_FREE] = -1
         self._meta[k.META_APPEND] = int(append_rows)
-        self._compaction = np.zeros(2, dtype=np.int64)  # compact_rows's cursor
+        self._compaction = np.zeros(3, dtype=np.int64)  # compact_rows's cursor
         # Blocks the last block walk of a scan created per ray it walked (None before one):
         # what ``scan.apply_scan`` expects of the next, to decide on a faulting thread.
         self.walk_blocks_per_ray: float | None = None
@@ -306,14 +306,17 @@ class VoxelGrid:
         return populated_ahead(room, lambda: int(meta[k.META_ROWS]), rows_ahead)
 
     def compact(self, max_moves: int | None = None) -> bool:
-        """Close the gaps of free rows: blocks slide down, keeping their order.
+        """Close the gaps of free rows with the last blocks (``compact_rows``).
 
         Moves at most ``max_moves`` blocks (all of them if None), then returns; the next
         call goes on where this one stopped. The grid stays whole between calls and may be
         read, changed and grown, but only an appending grid may create blocks meanwhile
-        (``max_moves`` needs ``append_rows``). Cells and the order of :meth:`cells` are
-        unchanged. Returns True once the pass is over: then no row is free but those freed
-        behind it between calls, which the next pass closes.
+        (``max_moves`` needs ``append_rows``). Cells are unchanged; the blocks below the
+        block count keep their rows, and one block from above it, the last ones in row
+        order, moves into each free row below it (so :meth:`cells` changes order). Returns
+        True once the pass is over: then no row is free but those freed between calls,
+        and those the blocks appended meanwhile kept above the count; the next pass
+        closes them.
 
         Raises:
             ValueError: ``max_moves`` below 1, or given for a grid that reuses free rows.
@@ -331,8 +334,7 @@ class VoxelGrid:
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
-        Cells and their order are unchanged; blocks slide down over the free rows first
-        (:meth:`compact`). The next growth starts again from this size. The pages of a
+        Cells are unchanged; the last blocks fill the free rows first (:meth:`compact`). The next growth starts again from this size. The pages of a
         reservation past the used blocks go back to the system. All-or-nothing, like
         :meth:`grow` (the moves are one kernel call, before any array is replaced).
         """

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from rolling_bonxai.grid import _kernels, voxel_grid
+from rolling_bonxai.grid import _copy_pool, _kernels
 from rolling_bonxai.grid.bonxai_format import encode_blocks, encode_cells
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
 
@@ -139,17 +139,17 @@ def test_copied_blocks_give_take_box_cells_in_its_order(
 def test_block_copies_do_not_depend_on_the_memory_they_land_in(
     compiled: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """``copy_box`` does not zero its arrays: ``copy_blocks`` must write every element."""
+    """``copy_box`` does not zero its arrays (new slabs or reused ones hold anything):
+    ``copy_blocks`` must write every element."""
     monkeypatch.setattr(_kernels, "copy_blocks", kernel("copy_blocks", compiled))
     grid, _ = filled_grid(12)
     copies = []
     for garbage in (0x00, 0x5A, 0xFF):
 
-        def filled(shape: tuple[int, int], dtype: type, byte: int = garbage) -> np.ndarray:
-            raw = np.full(shape[0] * shape[1] * np.dtype(dtype).itemsize, byte, np.uint8)
-            return raw.view(dtype).reshape(shape)
+        def filled(nbytes: int, byte: int = garbage) -> np.ndarray:
+            return np.full(nbytes, byte, np.uint8)
 
-        monkeypatch.setattr(voxel_grid, "_to_be_overwritten", filled)
+        monkeypatch.setattr(_copy_pool, "_new_slab", filled)
         copies.append([grid.copy_box(*box(lo, hi)) for lo, hi in BOXES])
     for blocks in zip(*copies, strict=True):
         for other in blocks[1:]:

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rolling_bonxai.grid import _kernels as k
+from rolling_bonxai.grid._copy_pool import BlockCopyPool
 from rolling_bonxai.grid._reserve import (
     physical_memory_bytes,
     populated_ahead,
@@ -150,7 +151,7 @@ class VoxelGrid:
     the gaps with :meth:`compact`, a slice at a time.
     """
 
-    __slots__ = ("_compaction", "_meta", "_storage", "walk_blocks_per_ray")
+    __slots__ = ("_compaction", "_copies", "_meta", "_storage", "walk_blocks_per_ray")
 
     def __init__(self, initial_blocks: int = _INITIAL_BLOCKS, *, append_rows: bool = False) -> None:
         capacity = max(8, int(initial_blocks))
@@ -177,6 +178,7 @@ class VoxelGrid:
         self._meta[k.META_FIRST_FREE] = -1
         self._meta[k.META_APPEND] = int(append_rows)
         self._compaction = np.zeros(3, dtype=np.int64)  # compact_rows's cursor
+        self._copies = BlockCopyPool()  # copy_box's memory, reused once a copy is dropped
         # Blocks the last block walk of a scan created per ray it walked (None before one):
         # what ``scan.apply_scan`` expects of the next, to decide on a faulting thread.
         self.walk_blocks_per_ray: float | None = None
@@ -334,10 +336,13 @@ class VoxelGrid:
     def shrink_to_fit(self) -> None:
         """Give back spare capacity: arrays sized to the allocated blocks, a tight table.
 
-        Cells are unchanged; the last blocks fill the free rows first (:meth:`compact`). The next growth starts again from this size. The pages of a
-        reservation past the used blocks go back to the system. All-or-nothing, like
-        :meth:`grow` (the moves are one kernel call, before any array is replaced).
+        Cells are unchanged; the last blocks fill the free rows first (:meth:`compact`).
+        The next growth starts again from this size. The pages of a reservation past the
+        used blocks go back to the system, and so does the memory kept for copies. All or
+        nothing, like :meth:`grow` (the moves are one kernel call, before any array is
+        replaced).
         """
+        self._copies.clear()
         self.compact()
         old = self._storage
         used = self.row_count  # the block count, now that no row is free
@@ -453,9 +458,7 @@ class VoxelGrid:
         if self.block_count and np.all(box_hi > box_lo):
             order = k.box_blocks_in_file_order(a.table, a.block_coords, self._meta, box_lo, box_hi)
         count = order.shape[0]
-        coords = _to_be_overwritten((count, 3), np.int32)  # copy_blocks writes every element
-        logodds = _to_be_overwritten((count, k.LEAF_CELLS), np.int32)
-        mask = _to_be_overwritten((count, k.MASK_WORDS), np.uint64)
+        coords, logodds, mask = self._copies.block_rows(count)  # copy_blocks writes them all
         cells = 0
         if count:
             cells = int(
@@ -478,14 +481,6 @@ class VoxelGrid:
         if not self.block_count or not np.all(box_hi > box_lo):
             return 0
         return int(k.remove_box(*self.kernel_arrays, box_lo, box_hi))
-
-
-def _to_be_overwritten(shape: tuple[int, int], dtype: type[_Scalar]) -> NDArray[_Scalar]:
-    """An array whose every element the caller writes before use.
-
-    Not zeroed: on an eviction, zeroing the copies' memory costs a fifth of the copy.
-    """
-    return np.empty(shape, dtype=dtype)  # noqa: TID251 (a test checks that all is written)
 
 
 def _blocks_spanned(voxels: NDArray[np.int32]) -> int:

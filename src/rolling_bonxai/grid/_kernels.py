@@ -59,6 +59,7 @@ META_FIRST_FREE = 3
 META_APPEND = 4
 META_SIZE = 5
 FREE_ROW = -(2**31)  # block_coords[row, 0] of a free row
+_INT32_LIMIT = 2.0**31  # voxel indices lie in [-2^31, 2^31)
 
 # Indices into the ``counters`` array of ``insert_scan``.
 COUNT_DROPPED = 0
@@ -1338,6 +1339,66 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[Int, Int, Int, Int, Int, Int]:
         np.int64(hi[1]),
         np.int64(hi[2]),
     )
+
+
+@njit(cache=True, nogil=True)
+def scan_endpoint_voxels(
+    cloud: np.ndarray, sensor: np.ndarray, max_range: float, inv_resolution: float
+) -> tuple[np.ndarray, Int, Int, bool]:
+    """Endpoint voxels of a cloud: hits first, then max-range misses, each in cloud order.
+
+    The arithmetic of the numpy steps it replaces, operation for operation (the same
+    float64 results): a point whose squared distance from the sensor is at least
+    ``max_range^2`` becomes ``sensor + (delta / sqrt(squared)) * max_range``; every
+    endpoint becomes ``floor(p * inv_resolution)`` per axis. Points with a non-finite
+    coordinate are dropped.
+
+    Args:
+        cloud: (N, 3) float64 points; sensor: (3,) float64, finite.
+
+    Returns:
+        (endpoints (E, 3) int32, hits, non-finite points, whether every endpoint index
+        fits int32; if not, the endpoints are not all written and must not be used).
+    """
+    n = cloud.shape[0]
+    limit_sq = max_range * max_range
+    hits = 0
+    misses = 0
+    for i in range(n):
+        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        dx, dy, dz = x - sensor[0], y - sensor[1], z - sensor[2]
+        if dx * dx + dy * dy + dz * dz >= limit_sq:
+            misses += 1
+        else:
+            hits += 1
+    nonfinite = n - hits - misses
+    out = np.zeros((hits + misses, 3), dtype=np.int32)
+    hit = 0
+    miss = hits
+    for i in range(n):
+        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        dx, dy, dz = x - sensor[0], y - sensor[1], z - sensor[2]
+        squared = dx * dx + dy * dy + dz * dz
+        if squared >= limit_sq:
+            root = np.sqrt(squared)
+            x = sensor[0] + (dx / root) * max_range
+            y = sensor[1] + (dy / root) * max_range
+            z = sensor[2] + (dz / root) * max_range
+            row = miss
+            miss += 1
+        else:
+            row = hit
+            hit += 1
+        for axis, value in enumerate((x, y, z)):
+            scaled = np.floor(value * inv_resolution)
+            if not (scaled >= -_INT32_LIMIT and scaled < _INT32_LIMIT):
+                return out, hits, nonfinite, False
+            out[row, axis] = np.int32(scaled)
+    return out, hits, nonfinite, True
 
 
 @njit(cache=True, nogil=True)

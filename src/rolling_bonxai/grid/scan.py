@@ -30,6 +30,9 @@ __all__ = [
 ]
 
 _INT32_LIMIT = 2.0**31
+_OUTSIDE_INT32 = (
+    "point outside the int32 voxel range (|p| / resolution must be < 2^31), or not finite"
+)
 _PARALLEL_MIN_RAYS = 1024  # below this, marking rays on two threads does not pay
 _PREFAULT_ROWS_PER_RAY = 2.0  # before a grid's first block walk: a cold street scan makes 2.1
 # The faulting thread's start and join cost the mapping thread about 1 ms here (waking an
@@ -170,9 +173,7 @@ def voxels_from_points(points: NDArray[np.float64], inv_resolution: float) -> ND
     """
     scaled = np.floor(points * inv_resolution)
     if scaled.size and not (np.all(scaled >= -_INT32_LIMIT) and np.all(scaled < _INT32_LIMIT)):
-        raise ValueError(
-            "point outside the int32 voxel range (|p| / resolution must be < 2^31), or not finite"
-        )
+        raise ValueError(_OUTSIDE_INT32)
     return scaled.astype(np.int32)
 
 
@@ -193,19 +194,13 @@ def scan_endpoints(
         raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
     if not (np.isfinite(max_range) and max_range > 0):
         raise ValueError(f"max_range must be a positive finite number of metres, got {max_range!r}")
-    finite = np.isfinite(cloud).all(axis=1)
-    n_nonfinite = int(cloud.shape[0] - np.count_nonzero(finite))
-    if n_nonfinite:
-        cloud = cloud[finite]
-    delta = cloud - sensor
-    squared = delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1] + delta[:, 2] * delta[:, 2]
-    is_miss = squared >= max_range * max_range
-    hits = cloud[~is_miss]
-    miss_delta = delta[is_miss]
-    misses = sensor + (miss_delta / np.sqrt(squared[is_miss])[:, None]) * max_range
-    endpoints = voxels_from_points(np.concatenate([hits, misses]), inv_resolution)
+    endpoints, n_hits, n_nonfinite, fits = k.scan_endpoint_voxels(
+        cloud, sensor, float(max_range), float(inv_resolution)
+    )
+    if not fits:
+        raise ValueError(_OUTSIDE_INT32)
     origin_voxel = voxels_from_points(sensor[None, :], inv_resolution)[0]
-    return ScanEndpoints(endpoints, int(hits.shape[0]), origin_voxel, n_nonfinite)
+    return ScanEndpoints(endpoints, int(n_hits), origin_voxel, int(n_nonfinite))
 
 
 def apply_scan(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,8 +19,10 @@ __all__ = ["warmup"]
 
 log = logging.getLogger(__name__)
 
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 
-def _frozen(array: NDArray[np.int32]) -> NDArray[np.int32]:
+
+def _frozen(array: NDArray[_Scalar]) -> NDArray[_Scalar]:
     """A read-only copy: numba compiles read-only arrays separately, and snapshots are."""
     copy = array.copy()
     copy.flags.writeable = False
@@ -65,7 +68,9 @@ def warmup() -> None:
         fine = OccupancyMap(0.1)
         fine.insert_point_cloud(sphere, (0.0, 0.0, 0.0), 5.0, chunk_filter=new_space_filter)
     occupancy.is_occupied(points)
-    _kernels.count_outside_heights(points, -1.0, 1.0)  # a rolling map's height band
+    for cloud in (points, _frozen(points)):  # decoded messages are read-only
+        _kernels.count_outside_heights(cloud, -1.0, 1.0)  # a rolling map's height band
+        _kernels.scan_endpoint_voxels(cloud, np.zeros(3), 5.0, 2.0)
     voxels, values = occupancy.cells()
     for v, x in ((voxels, values), (_frozen(voxels), _frozen(values))):
         occupancy.set_cells(v, x)

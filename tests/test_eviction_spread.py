@@ -108,7 +108,9 @@ def test_a_heavy_scan_does_not_enlarge_the_next_budgets(store_root: Path) -> Non
         light = list(rm._recent_integrate_s)
         rm.insert_point_cloud(ring_scan(origin, 1.2, n=20_000), origin)
         heavy = rm._last_integrate_s
-        assert heavy > max(light)  # 2500x the rays
+        # 2500x the rays; the map's first scan also pays one-off costs (kernels loaded from
+        # the cache, the chunk table built), which can exceed a heavy scan's whole update
+        assert heavy > max(light[1:])
         budget = rm._eviction_budget_s()
         assert budget == rolling_map._EVICTION_SHARE * float(np.median([*light, heavy]))
         assert budget < rolling_map._EVICTION_SHARE * heavy

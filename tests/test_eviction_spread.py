@@ -106,9 +106,9 @@ def test_a_heavy_scan_does_not_enlarge_the_next_budgets(store_root: Path) -> Non
         for _ in range(5):
             rm.insert_point_cloud(ring_scan(origin, 1.2, n=8), origin)
         light = list(rm._recent_integrate_s)
-        rm.insert_point_cloud(ring_scan(origin, 1.2, n=20_000), origin)
+        rm.insert_point_cloud(ring_scan(origin, 1.2, n=200_000), origin)
         heavy = rm._last_integrate_s
-        # 2500x the rays; the map's first scan also pays one-off costs (kernels loaded from
+        # 25,000x the rays; the map's first scan also pays one-off costs (kernels loaded from
         # the cache, the chunk table built), which can exceed a heavy scan's whole update
         assert heavy > max(light[1:])
         budget = rm._eviction_budget_s()

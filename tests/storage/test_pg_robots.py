@@ -63,15 +63,30 @@ def db_cells(url: str) -> dict[tuple[int, int, int], int]:
 Cells = dict[tuple[int, int, int], int]
 
 
+_PAIR_ATTEMPTS = 6
+
+
 def _run_split(
     tmp_path: Path, pg_server: PgServer, name: str, scans: int
 ) -> tuple[Cells, Cells, int]:
-    """Robots A (first half of the scans) and B (second half) at once, then one robot."""
+    """Robots A (first half of the scans) and B (second half) at once, then one robot.
+
+    Whether the two ever hold a chunk at once depends on their timing: each maps its half
+    in about two seconds, and a robot that starts late may find the other's chunks saved
+    already (then it loads them, and nothing is merged). A pair that merged nothing tested
+    nothing, so it maps again into a fresh map, up to ``_PAIR_ATTEMPTS`` times (about one
+    pair in four merges nothing here).
+    """
     params = _params(tmp_path)
     half = scans // 2
-    duo, solo = pg_server.url(f"{name}_duo"), pg_server.url(f"{name}_solo")
-    robots = [_replay(params, duo, 0, half), _replay(params, duo, half, scans - half)]
-    merges = sum(_finish(proc) for proc in robots)
+    merges = 0
+    for attempt in range(_PAIR_ATTEMPTS):
+        duo = pg_server.url(f"{name}_duo{attempt}")
+        robots = [_replay(params, duo, 0, half), _replay(params, duo, half, scans - half)]
+        merges = sum(_finish(proc) for proc in robots)
+        if merges:
+            break
+    solo = pg_server.url(f"{name}_solo")
     _finish(_replay(params, solo, 0, scans))
     return db_cells(duo), db_cells(solo), merges
 

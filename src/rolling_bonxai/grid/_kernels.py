@@ -59,7 +59,7 @@ META_FIRST_FREE = 3
 META_APPEND = 4
 META_SIZE = 5
 FREE_ROW = -(2**31)  # block_coords[row, 0] of a free row
-_INT32_LIMIT = 2.0**31  # voxel indices lie in [-2^31, 2^31)
+INT32_LIMIT = 2.0**31  # voxel indices lie in [-2^31, 2^31)
 
 # Indices into the ``counters`` array of ``insert_scan``.
 COUNT_DROPPED = 0
@@ -886,7 +886,7 @@ def _axis_cross(
 ) -> tuple[Any, tuple[Any, Any, Any]]:
     """At the step an axis reaches its ``edge`` (``_axis_edge``): its voxel, its next edge.
 
-    The axis is then exactly ``m`` voxels from the origin. With block edges only
+    The axis is then exactly ``moves`` voxels from the origin. With block edges only
     (``chunk_n`` 0) the next edge is 8 voxels on and found without a division.
     """
     moves, t, rest = edge
@@ -1341,6 +1341,16 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> tuple[Int, Int, Int, Int, Int, Int]:
     )
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _squared_distance(cloud: np.ndarray, i: Int, sensor: np.ndarray) -> float:
+    """Squared distance of point ``i`` from the sensor, or -1 if a coordinate is not finite."""
+    x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
+    if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        return -1.0
+    dx, dy, dz = x - sensor[0], y - sensor[1], z - sensor[2]
+    return dx * dx + dy * dy + dz * dz
+
+
 @njit(cache=True, nogil=True)
 def scan_endpoint_voxels(
     cloud: np.ndarray, sensor: np.ndarray, max_range: float, inv_resolution: float
@@ -1365,29 +1375,25 @@ def scan_endpoint_voxels(
     hits = 0
     misses = 0
     for i in range(n):
-        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-            continue
-        dx, dy, dz = x - sensor[0], y - sensor[1], z - sensor[2]
-        if dx * dx + dy * dy + dz * dz >= limit_sq:
+        squared = _squared_distance(cloud, i, sensor)
+        if squared >= limit_sq:
             misses += 1
-        else:
+        elif squared >= 0.0:
             hits += 1
     nonfinite = n - hits - misses
     out = np.zeros((hits + misses, 3), dtype=np.int32)
     hit = 0
     miss = hits
     for i in range(n):
-        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        squared = _squared_distance(cloud, i, sensor)
+        if squared < 0.0:
             continue
-        dx, dy, dz = x - sensor[0], y - sensor[1], z - sensor[2]
-        squared = dx * dx + dy * dy + dz * dz
+        x, y, z = cloud[i, 0], cloud[i, 1], cloud[i, 2]
         if squared >= limit_sq:
             root = np.sqrt(squared)
-            x = sensor[0] + (dx / root) * max_range
-            y = sensor[1] + (dy / root) * max_range
-            z = sensor[2] + (dz / root) * max_range
+            x = sensor[0] + ((x - sensor[0]) / root) * max_range
+            y = sensor[1] + ((y - sensor[1]) / root) * max_range
+            z = sensor[2] + ((z - sensor[2]) / root) * max_range
             row = miss
             miss += 1
         else:
@@ -1395,7 +1401,7 @@ def scan_endpoint_voxels(
             hit += 1
         for axis, value in enumerate((x, y, z)):
             scaled = np.floor(value * inv_resolution)
-            if not (scaled >= -_INT32_LIMIT and scaled < _INT32_LIMIT):
+            if not (scaled >= -INT32_LIMIT and scaled < INT32_LIMIT):
                 return out, hits, nonfinite, False
             out[row, axis] = np.int32(scaled)
     return out, hits, nonfinite, True

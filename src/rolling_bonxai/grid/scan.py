@@ -29,7 +29,6 @@ __all__ = [
     "voxels_from_points",
 ]
 
-_INT32_LIMIT = 2.0**31
 _OUTSIDE_INT32 = (
     "point outside the int32 voxel range (|p| / resolution must be < 2^31), or not finite"
 )
@@ -172,7 +171,7 @@ def voxels_from_points(points: NDArray[np.float64], inv_resolution: float) -> ND
         ValueError: if a point is not finite or its index does not fit in int32.
     """
     scaled = np.floor(points * inv_resolution)
-    if scaled.size and not (np.all(scaled >= -_INT32_LIMIT) and np.all(scaled < _INT32_LIMIT)):
+    if scaled.size and not (np.all(scaled >= -k.INT32_LIMIT) and np.all(scaled < k.INT32_LIMIT)):
         raise ValueError(_OUTSIDE_INT32)
     return scaled.astype(np.int32)
 

@@ -66,16 +66,18 @@ def drive_scans(args: argparse.Namespace) -> Scans:
 
 
 def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
-    return RollingParams().with_overrides(
-        **{
-            "occupancy.resolution": args.resolution,
-            "rolling.coordinate_system.chunk_size": args.chunk_size,
-            "rolling.loading_policy.neighborhood.radius": args.radius,
-            "rolling.asyncio.enable_io": True,
-            "rolling.storage.full_save_folder_path": str(root),
-            "sensor_model.max_range": args.max_range,
-        }
-    )
+    overrides: dict[str, object] = {
+        "occupancy.resolution": args.resolution,
+        "rolling.coordinate_system.chunk_size": args.chunk_size,
+        "rolling.loading_policy.neighborhood.radius": args.radius,
+        "rolling.asyncio.enable_io": True,
+        "rolling.storage.full_save_folder_path": str(root),
+        "sensor_model.max_range": args.max_range,
+    }
+    limit_mib = getattr(args, "save_backlog_limit_mib", None)
+    if limit_mib is not None:
+        overrides["rolling.asyncio.save_backlog_limit_mib"] = limit_mib
+    return RollingParams().with_overrides(**overrides)
 
 
 def run_side_by_side(
@@ -139,6 +141,7 @@ def run_side_by_side(
         "saves_written": float(io.saves_completed) if io else 0.0,
         "save_backlog_peak_mib": io.peak_save_backlog_bytes / 2**20 if io else 0.0,
         "urgent_saves": float(io.urgent_saves) if io else 0.0,
+        "save_waits": float(io.save_waits) if io else 0.0,
         "idle_chunks": float(stats.idle_chunks_evicted + stats.idle_chunks_merged),
         "rolling_grid_peak_mib": rolling_grid_bytes[0] / 2**20,
         "single_grid_mib": single.memory_usage_bytes / 2**20,
@@ -210,6 +213,11 @@ def main() -> None:
     parser.add_argument(
         "--rate-hz", type=float, default=0.0, help="pace the scans at this rate (0: flat out)"
     )
+    parser.add_argument(
+        "--save-backlog-limit-mib",
+        type=int,
+        help="MiB of chunks waiting for the disk past which mapping waits (default: the map's)",
+    )
     parser.add_argument("--json", type=Path, help="write every run's figures here")
     args = parser.parse_args()
     defaults = {"real": (0.05, 4.0, 4, 15.0), "drive": (0.1, 5.0, 2, 8.0)}[args.workload]
@@ -253,8 +261,9 @@ def main() -> None:
     print(f"| rolling / single total time | {med['rolling_over_single']:.2f} | <= 1.1 |")
     print(f"| rolling integrate / maintenance total | {med['integrate_total_s']:.2f} / "
           f"{med['maintenance_total_s']:.2f} s | |")  # fmt: skip
-    print(f"| chunks saved, save backlog peak, urgent saves | {med['saves_written']:.0f}, "
-          f"{med['save_backlog_peak_mib']:.1f} MiB, {med['urgent_saves']:.0f} | |")  # fmt: skip
+    print(f"| chunks saved, save backlog peak, urgent saves, saves that waited | "
+          f"{med['saves_written']:.0f}, {med['save_backlog_peak_mib']:.1f} MiB, "
+          f"{med['urgent_saves']:.0f}, {med['save_waits']:.0f} | |")  # fmt: skip
     print(f"| chunks the idle thread took out or merged | {med['idle_chunks']:.0f} | |")
     print(f"| grid memory: rolling peak / single at the end | {med['rolling_grid_peak_mib']:.0f} / "
           f"{med['single_grid_mib']:.0f} MiB | |")  # fmt: skip

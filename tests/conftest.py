@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import subprocess
@@ -96,6 +97,26 @@ def mount(*args: str) -> None:
         ):
             pytest.skip(f"mounting a tmpfs needs CAP_SYS_ADMIN (run as root): {message}")
         pytest.fail(f"mount {' '.join(args)} failed: {message}")
+
+
+def fill_tmpfs(mnt: Path) -> Path:
+    """Fill the tmpfs to its last page with one file; returns the file."""
+    filler = mnt / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        for block in (1 << 16, 1 << 12, 1):
+            data = b"\0" * block
+            while True:
+                try:
+                    os.write(fd, data)
+                except OSError as err:
+                    assert err.errno == errno.ENOSPC, err
+                    break
+    finally:
+        os.close(fd)
+    with pytest.raises(OSError, match="No space"):
+        (mnt / "probe").write_bytes(b"x" * 4096)
+    return filler
 
 
 @contextmanager

@@ -63,6 +63,7 @@ README_DEFAULTS: dict[str, object] = {
     "rolling.asyncio.num_load_threads": 3,
     "rolling.asyncio.num_save_threads": 1,
     "rolling.asyncio.max_save_backlog_mib": 64,
+    "rolling.asyncio.save_backlog_limit_mib": 256,
     "rolling.asyncio.idle_maintenance": True,
     "server.cleanup_interval_sec": 300.0,
     "stats.enable_stats": True,
@@ -171,6 +172,7 @@ PORT_ONLY_KEYS = frozenset(
     {
         "rolling.storage.url",
         "rolling.asyncio.max_save_backlog_mib",
+        "rolling.asyncio.save_backlog_limit_mib",
         "rolling.asyncio.idle_maintenance",
     }
 )
@@ -304,6 +306,8 @@ BAD_VALUES: list[tuple[str, object, str]] = [
     ("rolling.asyncio.num_save_threads", 1000, "[1, 64]"),
     ("rolling.asyncio.max_save_backlog_mib", -1, "[0, 65536]"),
     ("rolling.asyncio.max_save_backlog_mib", 65_537, "[0, 65536]"),
+    ("rolling.asyncio.save_backlog_limit_mib", -1, "[0, 65536]"),
+    ("rolling.asyncio.save_backlog_limit_mib", 65_537, "[0, 65536]"),
     ("server.cleanup_interval_sec", 0.0, "> 0"),
     ("stats.publish_rate", 0.0, "> 0"),
     ("stats.publish_rate", -3.0, "> 0"),

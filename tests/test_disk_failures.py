@@ -11,8 +11,6 @@ bigger or writable) a flush writes everything.
 from __future__ import annotations
 
 import contextlib
-import errno
-import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,7 +23,7 @@ from rolling_bonxai.errors import StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.rolling_map import RollingOccupancyMap
 from rolling_bonxai.storage.filesystem import FileChunkStore
-from tests.conftest import mount, mounted_tmpfs, ring_scan, rolling_params
+from tests.conftest import fill_tmpfs, mount, mounted_tmpfs, ring_scan, rolling_params
 
 Key = tuple[int, int, int]
 Cells = dict[tuple[int, int, int], int]
@@ -44,29 +42,9 @@ def tmpfs(tmp_path: Path) -> Iterator[Path]:
         yield mnt
 
 
-def _fill(mnt: Path) -> Path:
-    """Fill the tmpfs to its last page with one file; returns the file."""
-    filler = mnt / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o644)
-    try:
-        for block in (1 << 16, 1 << 12, 1):
-            data = b"\0" * block
-            while True:
-                try:
-                    os.write(fd, data)
-                except OSError as err:
-                    assert err.errno == errno.ENOSPC, err
-                    break
-    finally:
-        os.close(fd)
-    with pytest.raises(OSError, match="No space"):
-        (mnt / "probe").write_bytes(b"x" * 4096)
-    return filler
-
-
 def _break(mode: str, mnt: Path) -> None:
     if mode == "full":
-        _fill(mnt)
+        fill_tmpfs(mnt)
     else:
         mount("-o", "remount,ro", str(mnt))
 

@@ -16,14 +16,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rolling_bonxai.chunk_io import URGENT_SAVER_NAME, ChunkCells, ChunkIO, UnsavedChunksError
+from rolling_bonxai.chunk_io import (
+    DEFAULT_SAVE_BACKLOG_LIMIT_BYTES,
+    URGENT_SAVER_NAME,
+    ChunkCells,
+    ChunkIO,
+    UnsavedChunksError,
+)
 from rolling_bonxai.chunks.timestamp import ChunkTimestamp
 from rolling_bonxai.grid.bonxai_format import decode_cells
 from rolling_bonxai.grid.voxel_grid import VoxelGrid
 from rolling_bonxai.rolling_map import RollingOccupancyMap
 from rolling_bonxai.storage.filesystem import FileChunkStore
 from rolling_bonxai.types import ChunkKey
-from tests.conftest import ring_scan, rolling_params
+from tests.conftest import fill_tmpfs, mounted_tmpfs, ring_scan, rolling_params
 from tests.test_chunk_io import CS, WAIT_S, assert_same, file_cells, io_threads
 
 CELLS = 64
@@ -363,7 +369,132 @@ def test_bound_validation(tmp_path: Path) -> None:
     for bad in (-1, True, 1.5, "64MiB"):
         with pytest.raises(ValueError, match=r"max_save_backlog_bytes must be an integer >= 0"):
             ChunkIO(store, CS, max_save_backlog_bytes=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match=r"save_backlog_limit_bytes must be an integer >= 0"):
+            ChunkIO(store, CS, save_backlog_limit_bytes=bad)  # type: ignore[arg-type]
+    for bad_stall in (0, -1.0, "5"):
+        with pytest.raises(ValueError, match=r"save_stall_timeout_s must be a number > 0"):
+            ChunkIO(store, CS, save_stall_timeout_s=bad_stall)  # type: ignore[arg-type]
     store.close()
+
+
+class HeldStore(FileChunkStore):
+    """A real file store whose every write, on any thread, waits until ``gate`` is set: a disk
+    slower than the evictions, without timing. Counts the writes that finished."""
+
+    def __init__(self, root: Path, gate: threading.Event) -> None:
+        super().__init__(root)
+        self.gate = gate
+        self.entered = threading.Event()  # a write waits at the gate
+        self.finished = 0
+
+    def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
+        self.entered.set()
+        if not self.gate.wait(WAIT_S):  # hang guard: fails the save, never passes
+            raise RuntimeError("the test never opened the gate")
+        stamp = super().write(key, data, now_ns)
+        self.finished += 1
+        return stamp
+
+
+def submit_in_thread(
+    io: ChunkIO, key: ChunkKey, cells: ChunkCells
+) -> tuple[threading.Event, list[int]]:
+    """``io.submit_save`` on a thread of its own (it may wait); returns (returned, writes
+    finished when it returned)."""
+    returned = threading.Event()
+    finished: list[int] = []
+    store = io._store
+    assert isinstance(store, HeldStore)
+
+    def submit() -> None:
+        io.submit_save(key, cells)
+        finished.append(store.finished)
+        returned.set()
+
+    threading.Thread(target=submit, daemon=True).start()
+    return returned, finished
+
+
+def test_a_save_past_the_hard_limit_waits_for_a_write_to_finish(tmp_path: Path) -> None:
+    """Memory is bounded when the disk is slower than the evictions: a save that brings the
+    backlog over ``save_backlog_limit_bytes`` returns only once a write made room."""
+    gate = threading.Event()
+    store = HeldStore(tmp_path / "map", gate)
+    limit = 2 * SNAPSHOT_BYTES
+    io = ChunkIO(store, CS, max_save_backlog_bytes=0, save_backlog_limit_bytes=limit)
+    k0, k1, k2 = (0, 0, 3), (1, 0, 3), (2, 0, 3)
+    io.submit_save(k0, numbered(k0, 1))
+    io.submit_save(k1, numbered(k1, 2))  # at the limit, not over it: no wait
+    assert store.entered.wait(WAIT_S) and io.stats().save_waits == 0
+    returned, finished = submit_in_thread(io, k2, numbered(k2, 3))
+    # The gate is shut, so no write can finish and the third save must still be waiting.
+    assert not returned.wait(0.5)
+    assert io.stats().save_waits == 0  # counted once the wait ends
+    gate.set()
+    assert returned.wait(WAIT_S)
+    assert finished[0] >= 1  # it returned after a write, not before
+    io.close()
+    s = io.stats()
+    assert s.save_waits == 1 and s.save_wait_seconds > 0
+    for key, number in ((k0, 1), (k1, 2), (k2, 3)):
+        assert_same(file_cells(store, key), numbered(key, number))
+
+
+def test_a_disk_on_which_no_save_finishes_is_not_waited_for_again(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A hung disk must not stop the mapping: the wait ends after the stall timeout with a
+    warning, and later saves do not wait until a write finishes again."""
+    gate = threading.Event()
+    store = HeldStore(tmp_path / "map", gate)
+    stall_s = 0.3
+    io = ChunkIO(
+        store,
+        CS,
+        max_save_backlog_bytes=0,
+        save_backlog_limit_bytes=SNAPSHOT_BYTES,
+        save_stall_timeout_s=stall_s,
+    )
+    keys: list[ChunkKey] = [(i, 0, 4) for i in range(4)]
+    io.submit_save(keys[0], numbered(keys[0], 0))
+    with caplog.at_level("WARNING", logger="rolling_bonxai.chunk_io"):
+        io.submit_save(keys[1], numbered(keys[1], 1))  # over the limit; nothing finishes
+    s = io.stats()
+    assert s.save_waits == 1 and s.save_wait_seconds >= stall_s
+    assert "no chunk save finished for 0.3 s" in caplog.text
+    io.submit_save(keys[2], numbered(keys[2], 2))  # still stalled: no second wait
+    assert io.stats().save_waits == 1
+    gate.set()  # the disk comes back: every save lands
+    io.close()
+    assert store.finished == 3
+
+
+def test_failed_saves_do_not_make_later_saves_wait(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Snapshots whose write failed (here a real full tmpfs) stay in memory for a retry, and
+    only a retry drains them: they do not count against the hard limit, or a full disk would
+    stop the mapping until the stall timeout, on every save."""
+    with mounted_tmpfs(tmp_path, "256k", "mnt") as mnt:
+        store = FileChunkStore(mnt / "map")
+        fill_tmpfs(mnt)
+        io = ChunkIO(
+            store,
+            CS,
+            max_save_backlog_bytes=0,
+            save_backlog_limit_bytes=SNAPSHOT_BYTES,
+            save_stall_timeout_s=10.0,  # far longer than a write takes to fail
+        )
+        keys: list[ChunkKey] = [(i, 0, 5) for i in range(4)]
+        with caplog.at_level("WARNING", logger="rolling_bonxai.chunk_io"):
+            for number, key in enumerate(keys):
+                io.submit_save(key, numbered(key, number))  # returns once the others failed
+        assert "no chunk save finished" not in caplog.text  # no wait ran into the timeout
+        wait_until(lambda: io.stats().saves_failed == len(keys))
+        assert io.unsaved_keys() == set(keys)
+        assert io.stats().save_backlog_bytes == len(keys) * SNAPSHOT_BYTES  # all held
+        with pytest.raises(UnsavedChunksError, match="No space left"):
+            io.close()
 
 
 def test_the_parameter_reaches_the_map_s_io(tmp_path: Path) -> None:
@@ -383,3 +514,27 @@ def test_the_parameter_reaches_the_map_s_io(tmp_path: Path) -> None:
     assert default.rolling.asyncio.max_save_backlog_bytes == 64 * 2**20
     with RollingOccupancyMap(default) as rm:
         assert rm._io is not None and rm._io._max_backlog_bytes == 64 * 2**20
+        assert rm._io._limit_bytes == DEFAULT_SAVE_BACKLOG_LIMIT_BYTES == 256 * 2**20
+
+
+def test_the_hard_limit_parameter_reaches_the_map_s_io(tmp_path: Path) -> None:
+    """``rolling.asyncio.save_backlog_limit_mib`` is the map's hard limit, raised to the
+    urgent saver's bound where lower (the map waits only once that saver fell behind)."""
+    for limit_mib, bound_mib, expected_mib in ((32, 8, 32), (16, 64, 64), (0, 0, 0)):
+        params = rolling_params(
+            tmp_path / f"map{limit_mib}_{bound_mib}",
+            overrides={
+                "rolling.asyncio.save_backlog_limit_mib": limit_mib,
+                "rolling.asyncio.max_save_backlog_mib": bound_mib,
+            },
+        )
+        assert params.rolling.asyncio.save_backlog_limit_bytes == expected_mib * 2**20
+        with RollingOccupancyMap(params) as rm:
+            assert rm._io is not None and rm._io._limit_bytes == expected_mib * 2**20
+            if expected_mib == 0:  # every save waits for its write: all on disk at once
+                for x in np.arange(0.0, 6.0, 0.4):
+                    origin = np.array([float(x), 0.05, 0.05])
+                    rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+                io = rm.stats().io
+                assert io is not None and io.saves_completed > 0
+                assert io.save_waits > 0 and io.save_backlog_bytes == 0

@@ -25,7 +25,11 @@ keeps every core busy they barely run, so the backlog is bounded: once the bytes
 snapshots waiting for the disk exceed ``max_save_backlog_bytes``, one "urgent" saver at
 nice 5 (started on first need) also drains keys, oldest queued job first, until the backlog
 is back under the bound. Memory is then bounded by the bound plus what is being written,
-and the mapping thread never waits. Niceness is best effort (Linux per-thread nice; an
+and the mapping thread never waits, while the disk keeps up. When it does not (one write at
+a time, each waiting for its fsyncs, against evictions flat out), :meth:`ChunkIO.submit_save`
+waits past a hard limit, ``save_backlog_limit_bytes``, until writes made room; failed saves
+do not count there, and a disk on which no save finishes for ``save_stall_timeout_s`` is not
+waited for. Niceness is best effort (Linux per-thread nice; an
 unprivileged thread cannot lower it again, hence two threads rather than one that switches).
 
 A snapshot stays in memory until it is on disk, which gives the two properties the original
@@ -54,8 +58,9 @@ Decisions:
   save requests whose data is on disk (a snapshot superseded by a newer one of the same key
   counts when the newer one is written); ``saves_failed`` counts failed write attempts.
 * The backlog counts each queued save at its snapshot's ``nbytes`` when queued (block copies,
-  for an eviction) and recounts it once the saver has turned it into cells; failed saves held
-  for a retry count too (they hold memory), but only keys with a job to run are drained.
+  for an eviction, which the saver encodes straight to the file) until it is written; failed
+  saves held for a retry count too (they hold memory), but only keys with a job to run are
+  drained.
 """
 
 from __future__ import annotations
@@ -118,6 +123,10 @@ _WORKER_NICENESS = 5  # loaders and the urgent saver: on the mapping's critical 
 _SAVER_NICENESS = 19  # shard savers: only idle CPU (the urgent saver bounds their backlog)
 DEFAULT_MAX_SAVE_BACKLOG_BYTES = 64 * 2**20
 """Default bound of the snapshots waiting for the disk before the urgent saver helps."""
+DEFAULT_SAVE_BACKLOG_LIMIT_BYTES = 256 * 2**20
+"""Default hard bound of the snapshots waiting for the disk: past it, saves wait for room."""
+SAVE_STALL_TIMEOUT_S = 5.0
+""":meth:`ChunkIO.submit_save` stops waiting for room when no save finished for this long."""
 URGENT_SAVER_NAME = "rolling-bonxai-save-urgent"
 
 
@@ -353,7 +362,9 @@ class IOStats:
     ``save_backlog_bytes`` is the memory held by snapshots waiting for the disk (queued,
     being written or failed), ``peak_save_backlog_bytes`` its highest value so far;
     ``urgent_saves`` counts the disk operations (writes and set-asides) the urgent saver ran
-    because that backlog was over its bound: backpressure.
+    because that backlog was over its bound; ``save_waits`` counts the saves that waited for
+    room because it was over its hard limit (the disk slower than the evictions), and
+    ``save_wait_seconds`` the time they waited.
     """
 
     loads_requested: int
@@ -376,6 +387,8 @@ class IOStats:
     save_backlog_bytes: int = 0
     peak_save_backlog_bytes: int = 0
     urgent_saves: int = 0
+    save_waits: int = 0
+    save_wait_seconds: float = 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,9 +439,15 @@ class ChunkIO:
             the urgent saver (nice 5) helps the savers (nice 19), oldest queued job first,
             until the backlog is back under it (``rolling.asyncio.max_save_backlog_mib``).
             0: it helps whenever anything waits.
+        save_backlog_limit_bytes: Hard bound of that backlog, taken as
+            ``max_save_backlog_bytes`` where lower (``rolling.asyncio.save_backlog_limit_mib``):
+            :meth:`submit_save` waits for room past it (see there).
+        save_stall_timeout_s: :meth:`submit_save` stops waiting for room once no save
+            finished for this long (> 0), and waits again only once one has.
 
     Raises:
-        ValueError: If a thread count is below 1 or the backlog bound is not an int >= 0.
+        ValueError: If a thread count is below 1, a backlog bound is not an int >= 0, or the
+            stall timeout is not positive.
     """
 
     def __init__(
@@ -440,6 +459,8 @@ class ChunkIO:
         clock_ns: Callable[[], int] = time.time_ns,
         retry_after_s: float | None = None,
         max_save_backlog_bytes: int = DEFAULT_MAX_SAVE_BACKLOG_BYTES,
+        save_backlog_limit_bytes: int = DEFAULT_SAVE_BACKLOG_LIMIT_BYTES,
+        save_stall_timeout_s: float = SAVE_STALL_TIMEOUT_S,
     ) -> None:
         if retry_after_s is not None and not (0.0 < float(retry_after_s) <= MAX_RETRY_PAUSE_S):
             raise ValueError(
@@ -457,10 +478,19 @@ class ChunkIO:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         bound = max_save_backlog_bytes
-        if isinstance(bound, bool) or not isinstance(bound, int) or bound < 0:
+        limit = save_backlog_limit_bytes
+        for name, value, default in (
+            ("max_save_backlog_bytes", bound, "64 MiB"),
+            ("save_backlog_limit_bytes", limit, "256 MiB"),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(
+                    f"{name} must be an integer >= 0 (bytes), got {value!r}; the default is "
+                    f"{default}"
+                )
+        if not (isinstance(save_stall_timeout_s, int | float) and save_stall_timeout_s > 0):
             raise ValueError(
-                f"max_save_backlog_bytes must be an integer >= 0 (bytes), got {bound!r}; "
-                f"the default is {DEFAULT_MAX_SAVE_BACKLOG_BYTES} (64 MiB)"
+                f"save_stall_timeout_s must be a number > 0 (s), got {save_stall_timeout_s!r}"
             )
         self._store = store
         self._cs = coordinate_system
@@ -488,6 +518,11 @@ class ChunkIO:
         self._max_backlog_bytes = bound
         self._backlog_bytes = 0  # sum of _SaveOp.nbytes over every op held in self._keys
         self._peak_backlog_bytes = 0
+        self._limit_bytes = max(limit, bound)
+        self._stall_s = float(save_stall_timeout_s)
+        self._stalled_at: int | None = None  # self._progress when a wait for room gave up
+        self._save_waits = 0
+        self._save_wait_seconds = 0.0
         self._submitted: deque[tuple[int, ChunkKey, _KeyOps]] = deque()  # jobs, oldest first
         self._urgent_wake = threading.Condition(self._lock)
         self._urgent_thread: threading.Thread | None = None  # started on first need
@@ -610,6 +645,8 @@ class ChunkIO:
                 save_backlog_bytes=self._backlog_bytes,
                 peak_save_backlog_bytes=self._peak_backlog_bytes,
                 urgent_saves=self._urgent_saves,
+                save_waits=self._save_waits,
+                save_wait_seconds=self._save_wait_seconds,
             )
 
     # ------------------------------------------------------------------ loads
@@ -808,7 +845,12 @@ class ChunkIO:
         """Queue a save of ``cells`` as the chunk ``key`` (FIFO; encoding in the worker).
 
         The snapshot is held in memory until it is on disk; loads of the key are served
-        from it meanwhile.
+        from it meanwhile. Once queued, it waits while the snapshots the savers still have
+        to write exceed the hard limit (``save_backlog_limit_bytes``): the disk is slower
+        than the evictions, and memory would grow without end. Failed saves held for a
+        retry do not count (nothing drains them but a retry), and when no save finished for
+        ``save_stall_timeout_s`` (a hung disk) it stops waiting, logs a warning and does
+        not wait again until a save finishes.
 
         Args:
             key: Chunk coordinate (cx, cy, cz).
@@ -836,6 +878,48 @@ class ChunkIO:
             self._check_open()
             self._saves_requested += 1
             self._queue_op_locked(key, _SaveOp(cells, cells.nbytes))
+            if self._backlog_bytes > self._limit_bytes:
+                self._wait_for_room_locked()
+
+    def _draining_bytes_locked(self) -> int:
+        """Backlog bytes the savers will write: all but those of keys whose save failed."""
+        held = 0
+        for state in self._keys.values():
+            if state.error is not None:
+                held += sum(op.nbytes for op in state.ops if isinstance(op, _SaveOp))
+        return self._backlog_bytes - held
+
+    def _wait_for_room_locked(self) -> None:
+        """Wait until the savers' backlog is under the hard limit (see :meth:`submit_save`)."""
+        if self._stalled_at == self._progress:
+            return  # gave up on this disk; no save finished since
+        started = last_change = time.monotonic()
+        last_progress = self._progress
+        waited = False
+        while self._draining_bytes_locked() > self._limit_bytes:
+            if not waited and self._save_waits == 0:
+                log.warning(
+                    "saves cannot keep up with evictions: %.0f MiB of chunks wait for the disk, "
+                    "so mapping waits for them (rolling.asyncio.save_backlog_limit_mib)",
+                    self._backlog_bytes / 2**20,
+                )
+            waited = True
+            self._changed.wait(self._stall_s / 4)
+            now = time.monotonic()
+            if self._progress != last_progress:
+                last_progress, last_change = self._progress, now
+            elif now - last_change >= self._stall_s:
+                self._stalled_at = self._progress
+                log.warning(
+                    "no chunk save finished for %g s: mapping goes on without waiting for the "
+                    "disk, and the %.0f MiB of chunks waiting for it stay in memory",
+                    self._stall_s,
+                    self._backlog_bytes / 2**20,
+                )
+                break
+        if waited:
+            self._save_waits += 1
+            self._save_wait_seconds += time.monotonic() - started
 
     def set_aside(self, key: ChunkKey, reason: str) -> None:
         """Queue moving the key's files into the quarantine, ordered with its saves.

@@ -16,6 +16,7 @@ The tree mirrors the parameters declared by the original C++ node (SPEC C10.1)::
           storage:            full_save_folder_path, url (this port: a database store)
           asyncio:            enable_io, num_load_threads, num_save_threads,
                               max_save_backlog_mib (this port: the save backlog bound),
+                              save_backlog_limit_mib (this port: where mapping waits),
                               idle_maintenance (this port: transition work between scans)
         server:        cleanup_interval_sec
         stats:         enable_stats, quick_stats, publish_occupied_voxels, publish_rate
@@ -189,6 +190,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "rolling.asyncio.num_load_threads": (1, MAX_THREADS),
     "rolling.asyncio.num_save_threads": (1, MAX_THREADS),
     "rolling.asyncio.max_save_backlog_mib": (0, MAX_SAVE_BACKLOG_MIB),
+    "rolling.asyncio.save_backlog_limit_mib": (0, MAX_SAVE_BACKLOG_MIB),
 }
 """Ranges of the bounded parameters, by dotted key (documentation and tests; the sections
 check them). Beyond these, n = chunk_size / resolution is at most
@@ -665,6 +667,11 @@ class AsyncIOParams(_Section):
             saver at nice 5 writes the oldest ones, until the backlog is back under it; in
             [0, 65536] (this port; 0: it helps whenever anything waits). It bounds the
             memory of saves when mapping keeps every core busy.
+        save_backlog_limit_mib: MiB of snapshots waiting for the disk beyond which the
+            mapping waits for saves to finish: the hard bound of their memory when the disk
+            is slower than the evictions (this port; in [0, 65536], default 256; taken as
+            ``max_save_backlog_mib`` where lower). Failed saves held for a retry do not
+            count, and a disk on which no save finishes for a while is not waited for.
         idle_maintenance: Do the pending transition work (take deactivated chunks out of
             memory, merge finished loads) on a background thread between scans, one chunk
             at a time, so the next scan finds little left (this port; default true). Off:
@@ -678,6 +685,7 @@ class AsyncIOParams(_Section):
     num_load_threads: int = 3
     num_save_threads: int = 1
     max_save_backlog_mib: int = 64
+    save_backlog_limit_mib: int = 256
     idle_maintenance: bool = True
 
     def __post_init__(self) -> None:
@@ -704,11 +712,27 @@ class AsyncIOParams(_Section):
             " (MiB of snapshots waiting for the disk before a saver at normal priority helps; "
             "the default 64 suits most robots, lower it to bound memory more tightly)",
         )
+        _check_int_range(
+            self._key("save_backlog_limit_mib"),
+            self.save_backlog_limit_mib,
+            0,
+            MAX_SAVE_BACKLOG_MIB,
+            " (MiB of snapshots waiting for the disk before mapping waits for it; the default "
+            "256 lets bursts of evictions pass, lower it to bound memory more tightly)",
+        )
 
     @property
     def max_save_backlog_bytes(self) -> int:
         """``max_save_backlog_mib`` in bytes."""
         return self.max_save_backlog_mib * 2**20
+
+    @property
+    def save_backlog_limit_bytes(self) -> int:
+        """``save_backlog_limit_mib`` in bytes, or ``max_save_backlog_mib``'s if that is higher.
+
+        Mapping waits only once the urgent saver could not keep the lower bound.
+        """
+        return max(self.save_backlog_limit_mib, self.max_save_backlog_mib) * 2**20
 
 
 @dataclass(frozen=True, slots=True)

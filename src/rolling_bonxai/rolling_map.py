@@ -308,6 +308,7 @@ class RollingOccupancyMap:
                 num_load_threads=p.rolling.asyncio.num_load_threads,
                 num_save_threads=p.rolling.asyncio.num_save_threads,
                 max_save_backlog_bytes=p.rolling.asyncio.max_save_backlog_bytes,
+                save_backlog_limit_bytes=p.rolling.asyncio.save_backlog_limit_bytes,
                 clock_ns=clock_ns,
                 # A database comes back by itself: retry failed saves with a growing pause.
                 retry_after_s=_DB_RETRY_S if is_database_url(p.rolling.storage.target) else None,

@@ -386,13 +386,15 @@ class HeldStore(FileChunkStore):
         self.gate = gate
         self.entered = threading.Event()  # a write waits at the gate
         self.finished = 0
+        self._count_lock = threading.Lock()  # the shard saver and the urgent one both write
 
     def write(self, key: ChunkKey, data: bytes, now_ns: int) -> ChunkTimestamp:
         self.entered.set()
         if not self.gate.wait(WAIT_S):  # hang guard: fails the save, never passes
             raise RuntimeError("the test never opened the gate")
         stamp = super().write(key, data, now_ns)
-        self.finished += 1
+        with self._count_lock:
+            self.finished += 1
         return stamp
 
 

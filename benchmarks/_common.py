@@ -10,10 +10,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from rolling_bonxai import RollingParams
 
 HIT, MISS, CLAMP_MIN, CLAMP_MAX, THRESHOLD = 0.7, 0.4, 0.12, 0.97, 0.5
 AVIA_DIR = (
@@ -61,6 +64,24 @@ def machine_info() -> dict[str, str]:
         "rolling-bonxai": _version("rolling-bonxai"),
         "octomap-python": _version("octomap-python"),
     }
+
+
+def window_params(root: Path, args: Any, **overrides: object) -> RollingParams:
+    """A disk-backed rolling map's parameters from ``args`` (resolution, chunk_size, radius,
+    max_range: m, m, chunks, m), chunks stored under ``root``, then ``overrides`` (dotted)."""
+    from rolling_bonxai import RollingParams
+
+    return RollingParams().with_overrides(
+        **{
+            "occupancy.resolution": args.resolution,
+            "rolling.coordinate_system.chunk_size": args.chunk_size,
+            "rolling.loading_policy.neighborhood.radius": args.radius,
+            "rolling.asyncio.enable_io": True,
+            "rolling.storage.full_save_folder_path": str(root),
+            "sensor_model.max_range": args.max_range,
+            **overrides,
+        }
+    )
 
 
 def median_time(fn: Callable[[], Any], runs: int, setup: Callable[[], Any] | None = None) -> float:

@@ -40,7 +40,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from _common import AVIA_DIR, machine_info
+from _common import AVIA_DIR, machine_info, window_params
 
 from rolling_bonxai import OccupancyMap, RollingOccupancyMap, RollingParams, sim, warmup
 from rolling_bonxai.adapters import ScanDataset
@@ -66,18 +66,10 @@ def drive_scans(args: argparse.Namespace) -> Scans:
 
 
 def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
-    overrides: dict[str, object] = {
-        "occupancy.resolution": args.resolution,
-        "rolling.coordinate_system.chunk_size": args.chunk_size,
-        "rolling.loading_policy.neighborhood.radius": args.radius,
-        "rolling.asyncio.enable_io": True,
-        "rolling.storage.full_save_folder_path": str(root),
-        "sensor_model.max_range": args.max_range,
-    }
     limit_mib = getattr(args, "save_backlog_limit_mib", None)
-    if limit_mib is not None:
-        overrides["rolling.asyncio.save_backlog_limit_mib"] = limit_mib
-    return RollingParams().with_overrides(**overrides)
+    if limit_mib is None:
+        return window_params(root, args)
+    return window_params(root, args, **{"rolling.asyncio.save_backlog_limit_mib": limit_mib})
 
 
 def run_side_by_side(

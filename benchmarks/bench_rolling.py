@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import machine_info
+from _common import machine_info, window_params
 
 from rolling_bonxai import OccupancyMap, RollingOccupancyMap, RollingParams, sim, warmup
 from rolling_bonxai.rolling_map import occupancy_options
@@ -42,16 +42,7 @@ def rss_bytes() -> int:
 
 
 def make_params(root: Path, args: argparse.Namespace) -> RollingParams:
-    return RollingParams().with_overrides(
-        **{
-            "occupancy.resolution": args.resolution,
-            "rolling.coordinate_system.chunk_size": args.chunk_size,
-            "rolling.loading_policy.neighborhood.radius": args.radius,
-            "rolling.asyncio.enable_io": True,
-            "rolling.storage.full_save_folder_path": str(root),
-            "sensor_model.max_range": args.max_range,
-        }
-    )
+    return window_params(root, args)
 
 
 def scans(args: argparse.Namespace, count: int | None = None):  # type: ignore[no-untyped-def]

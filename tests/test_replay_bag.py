@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -126,6 +127,34 @@ def test_cli_replays_a_bag_records_outputs_and_reports_every_count(tmp_path: Pat
     assert counts["/rolling_bonxai/chunk_stats"] == 3
     assert counts["/rolling_bonxai/chunk_markers"] == 2
     assert state.state in {"STABLE_SOURCE", "HYSTERESIS_SOURCE", "HYSTERESIS_NEXT"}
+
+
+def test_cli_replay_reports_the_saves_that_waited_for_the_disk(tmp_path: Path) -> None:
+    """With a hard save backlog limit of 0 every save waits for its write; the summary says
+    how many did, so a user who sees mapping slow down on a slow disk learns why."""
+    scene = make_scene(n_clouds=12, points=200)
+    bag = write_bag(tmp_path / "in", scene, "ros2_mcap")
+    result = runner.invoke(
+        app,
+        [
+            "replay",
+            str(bag),
+            "--out",
+            str(tmp_path / "store"),
+            "--set",
+            "rolling.coordinate_system.chunk_size=1.6",
+            "--set",
+            "rolling.asyncio.max_save_backlog_mib=0",
+            "--set",
+            "rolling.asyncio.save_backlog_limit_mib=0",
+            "--quiet",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    found = re.search(r"saves that waited for the disk\D*([\d,]+) \(", result.output)
+    assert found is not None, result.output
+    assert int(found.group(1).replace(",", "")) > 0, found.group(0)
+    assert _cells(tmp_path / "store")  # every chunk that waited is on disk
 
 
 def test_cli_wrong_topic_lists_the_pointcloud2_topics(tmp_path: Path) -> None:

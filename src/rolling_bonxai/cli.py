@@ -256,6 +256,7 @@ def _summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ),
         ("written / read", f"{_mb(s.bytes_written)} / {_mb(s.bytes_read)}"),
         ("save / load throughput", f"{s.save_mb_per_s:,.1f} / {s.load_mb_per_s:,.1f} MB/s"),
+        ("saves that waited for the disk", f"{s.disk_waits:,} ({s.disk_wait_s:,.1f} s)"),
         ("peak RSS", _mb(s.peak_rss_bytes)),
         ("map memory (last / peak)", f"{_mb(s.map_memory_bytes)} / {_mb(s.peak_map_memory_bytes)}"),
         ("dropped points (outside the window)", f"{s.dropped_points:,}"),

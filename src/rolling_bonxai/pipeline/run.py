@@ -123,6 +123,9 @@ class RunSummary:
 
     ``scans`` counts clouds mapped; ``clouds`` counts every cloud read (mapped, TF failures
     and unreadable ones); the ``points_*`` fields split the points read by what became of them.
+    ``disk_waits`` counts the saves that waited for the disk because the chunks waiting for it
+    were over ``rolling.asyncio.save_backlog_limit_mib``, ``disk_wait_s`` the seconds they
+    waited.
     """
 
     scans: int = 0
@@ -145,6 +148,8 @@ class RunSummary:
     bytes_read: int = 0
     save_mb_per_s: float = 0.0
     load_mb_per_s: float = 0.0
+    disk_waits: int = 0
+    disk_wait_s: float = 0.0
     peak_rss_bytes: int = 0
     map_memory_bytes: int = 0
     peak_map_memory_bytes: int = 0
@@ -260,6 +265,8 @@ class Recorder:
             out.quarantined_files = io.quarantined
             out.save_mb_per_s = _mb_per_s(io.bytes_written, io.save_seconds)
             out.load_mb_per_s = _mb_per_s(io.bytes_read, io.load_seconds)
+            out.disk_waits = io.save_waits
+            out.disk_wait_s = io.save_wait_seconds
         return out
 
 

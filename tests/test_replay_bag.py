@@ -85,6 +85,20 @@ def test_two_bags_of_one_run_replay_like_one(tmp_path: Path) -> None:
 runner = CliRunner()
 
 
+def replay_args(bag: Path, store: Path, *extra: str) -> list[str]:
+    """``replay`` of ``bag`` into ``store`` with 1.6 m chunks, quiet, plus ``extra``."""
+    return [
+        "replay",
+        str(bag),
+        "--out",
+        str(store),
+        "--set",
+        "rolling.coordinate_system.chunk_size=1.6",
+        *extra,
+        "--quiet",
+    ]
+
+
 def test_cli_replays_a_bag_records_outputs_and_reports_every_count(tmp_path: Path) -> None:
     from rosbags.highlevel import AnyReader
 
@@ -93,19 +107,9 @@ def test_cli_replays_a_bag_records_outputs_and_reports_every_count(tmp_path: Pat
     out_bag = tmp_path / "outputs.mcap"
     result = runner.invoke(
         app,
-        [
-            "replay",
-            str(bag),
-            "--out",
-            str(tmp_path / "store"),
-            "--set",
-            "rolling.coordinate_system.chunk_size=1.6",
-            "--set",
-            "occupancy.resolution=0.1",
-            "--out-bag",
-            str(out_bag),
-            "--quiet",
-        ],
+        replay_args(
+            bag, tmp_path / "store", "--set", "occupancy.resolution=0.1", "--out-bag", str(out_bag)
+        ),
     )
     assert result.exit_code == 0, result.output
     for row in ("scans mapped / clouds read", "without a transform", "non-finite", "dropped"):
@@ -134,21 +138,9 @@ def test_cli_replay_reports_the_saves_that_waited_for_the_disk(tmp_path: Path) -
     how many did, so a user who sees mapping slow down on a slow disk learns why."""
     scene = make_scene(n_clouds=12, points=200)
     bag = write_bag(tmp_path / "in", scene, "ros2_mcap")
+    limits = ["rolling.asyncio.max_save_backlog_mib=0", "rolling.asyncio.save_backlog_limit_mib=0"]
     result = runner.invoke(
-        app,
-        [
-            "replay",
-            str(bag),
-            "--out",
-            str(tmp_path / "store"),
-            "--set",
-            "rolling.coordinate_system.chunk_size=1.6",
-            "--set",
-            "rolling.asyncio.max_save_backlog_mib=0",
-            "--set",
-            "rolling.asyncio.save_backlog_limit_mib=0",
-            "--quiet",
-        ],
+        app, replay_args(bag, tmp_path / "store", "--set", limits[0], "--set", limits[1])
     )
     assert result.exit_code == 0, result.output
     found = re.search(r"saves that waited for the disk\D*([\d,]+) \(", result.output)

@@ -480,13 +480,13 @@ class ChunkIO:
         bound = max_save_backlog_bytes
         limit = save_backlog_limit_bytes
         for name, value, default in (
-            ("max_save_backlog_bytes", bound, "64 MiB"),
-            ("save_backlog_limit_bytes", limit, "256 MiB"),
+            ("max_save_backlog_bytes", bound, DEFAULT_MAX_SAVE_BACKLOG_BYTES),
+            ("save_backlog_limit_bytes", limit, DEFAULT_SAVE_BACKLOG_LIMIT_BYTES),
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(
                     f"{name} must be an integer >= 0 (bytes), got {value!r}; the default is "
-                    f"{default}"
+                    f"{default} ({default // 2**20} MiB)"
                 )
         if not (isinstance(save_stall_timeout_s, int | float) and save_stall_timeout_s > 0):
             raise ValueError(

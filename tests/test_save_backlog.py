@@ -442,6 +442,62 @@ def test_a_save_past_the_hard_limit_waits_for_a_write_to_finish(tmp_path: Path) 
         assert_same(file_cells(store, key), numbered(key, number))
 
 
+def test_a_flush_s_save_still_waits_for_room_but_is_neither_warned_of_nor_counted(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A flush or a close waits for every save anyway: its saves past the hard limit still
+    wait for a write (memory stays bounded), but ``save_waits`` and the warning are for the
+    waits that slow mapping."""
+    gate = threading.Event()
+    store = HeldStore(tmp_path / "map", gate)
+    io = ChunkIO(store, CS, max_save_backlog_bytes=0, save_backlog_limit_bytes=SNAPSHOT_BYTES)
+    k0, k1 = (0, 0, 6), (1, 0, 6)
+    with caplog.at_level("WARNING", logger="rolling_bonxai.chunk_io"), io.flushing():
+        io.submit_save(k0, numbered(k0, 1))  # at the limit: no wait
+        assert store.entered.wait(WAIT_S)
+        returned, finished = submit_in_thread(io, k1, numbered(k1, 2))
+        assert not returned.wait(0.5)  # over it, and no write can finish: it waits
+        gate.set()
+        assert returned.wait(WAIT_S) and finished[0] >= 1
+    io.close()
+    s = io.stats()
+    assert s.save_waits == 0 and s.save_wait_seconds == 0.0
+    assert "cannot keep up" not in caplog.text
+    for key, number in ((k0, 1), (k1, 2)):
+        assert_same(file_cells(store, key), numbered(key, number))
+
+
+def test_a_map_s_flush_and_close_are_not_counted_as_mapping_waits(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """With a hard limit of 0 every save waits for its write. A map that never left its
+    chunks waited for none while mapping; its flush and close wait for every chunk, which
+    neither says that saves cannot keep up with evictions nor counts as a mapping wait (a
+    replay's summary would blame the disk for a slow mapping)."""
+    params = rolling_params(
+        tmp_path / "map",
+        overrides={
+            "rolling.asyncio.save_backlog_limit_mib": 0,
+            "rolling.asyncio.max_save_backlog_mib": 0,
+        },
+    )
+    origin = np.array([0.0, 0.05, 0.05])
+    with caplog.at_level("WARNING", logger="rolling_bonxai.chunk_io"):
+        rm = RollingOccupancyMap(params)
+        for _ in range(3):
+            rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+        dirty = rm.dirty_chunks()
+        assert len(dirty) > 1
+        assert rm.flush()
+        io = rm.stats().io
+        assert io is not None and io.saves_completed == len(dirty) and io.save_waits == 0
+        rm.insert_point_cloud(ring_scan(origin, 1.5), origin)  # dirty again
+        rm.close()
+    io = rm.stats().io
+    assert io is not None and io.saves_completed > len(dirty) and io.save_waits == 0
+    assert "cannot keep up" not in caplog.text
+
+
 def test_a_disk_on_which_no_save_finishes_is_not_waited_for_again(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -65,6 +65,7 @@ Decisions:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import heapq
 import itertools
@@ -74,7 +75,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -523,6 +524,7 @@ class ChunkIO:
         self._stalled_at: int | None = None  # self._progress when a wait for room gave up
         self._save_waits = 0
         self._save_wait_seconds = 0.0
+        self._flushing = 0  # callers inside flushing(): their waits are expected
         self._submitted: deque[tuple[int, ChunkKey, _KeyOps]] = deque()  # jobs, oldest first
         self._urgent_wake = threading.Condition(self._lock)
         self._urgent_thread: threading.Thread | None = None  # started on first need
@@ -881,6 +883,22 @@ class ChunkIO:
             if self._backlog_bytes > self._limit_bytes:
                 self._wait_for_room_locked()
 
+    @contextlib.contextmanager
+    def flushing(self) -> Iterator[None]:
+        """Saves submitted in the block are a flush's (a caller that waits for every save).
+
+        One that waits for room under the hard limit still waits, so memory stays bounded,
+        but that wait is expected: it is neither warned of nor counted in ``save_waits``,
+        which count the waits that slowed mapping.
+        """
+        with self._lock:
+            self._flushing += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._flushing -= 1
+
     def _draining_bytes_locked(self) -> int:
         """Backlog bytes the savers will write: all but those of keys whose save failed."""
         held = 0
@@ -896,8 +914,9 @@ class ChunkIO:
         started = last_change = time.monotonic()
         last_progress = self._progress
         waited = False
+        flushing = self._flushing > 0
         while self._draining_bytes_locked() > self._limit_bytes:
-            if not waited and self._save_waits == 0:
+            if not waited and self._save_waits == 0 and not flushing:
                 log.warning(
                     "saves cannot keep up with evictions: %.0f MiB of chunks wait for the disk, "
                     "so mapping waits for them (rolling.asyncio.save_backlog_limit_mib)",
@@ -917,7 +936,7 @@ class ChunkIO:
                     self._backlog_bytes / 2**20,
                 )
                 break
-        if waited:
+        if waited and not flushing:
             self._save_waits += 1
             self._save_wait_seconds += time.monotonic() - started
 

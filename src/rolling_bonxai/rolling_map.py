@@ -1287,24 +1287,26 @@ class RollingOccupancyMap:
         """Take every deactivated chunk out, hand every dirty one to the saver.
 
         Each chunk is marked clean only after its snapshot was handed over. A chunk whose
-        snapshot cannot be taken or queued stays dirty; the errors come back by key.
+        snapshot cannot be taken or queued stays dirty; the errors come back by key. The
+        caller waits for every save, so a save that waits for the disk here does not count
+        as one that slowed mapping (``ChunkIO.flushing``).
         """
-        self._drain_evictions(len(self._evicting))
+        io = self._io
         errors: dict[ChunkKey, Exception] = {}
-        if self._io is None:
-            return errors
-        for key in sorted(k for k, dirty in self._active.items() if dirty):
-            lo, hi = self._coords.chunk_voxel_bounds(key)
-            try:
-                self._io.submit_save(
-                    key, ChunkCells(*self._map.grid.take_box(lo, hi, remove=False))
-                )
-            except Exception as err:  # reported by close(); the others are still saved
-                log.error("could not queue the save of chunk %s: %s", key, err)
-                errors[key] = err
-                continue
-            self._set_dirty(key, False)
-            self._counters.chunks_saved += 1
+        with io.flushing() if io is not None else nullcontext():
+            self._drain_evictions(len(self._evicting))
+            if io is None:
+                return errors
+            for key in sorted(k for k, dirty in self._active.items() if dirty):
+                lo, hi = self._coords.chunk_voxel_bounds(key)
+                try:
+                    io.submit_save(key, ChunkCells(*self._map.grid.take_box(lo, hi, remove=False)))
+                except Exception as err:  # reported by close(); the others are still saved
+                    log.error("could not queue the save of chunk %s: %s", key, err)
+                    errors[key] = err
+                    continue
+                self._set_dirty(key, False)
+                self._counters.chunks_saved += 1
         return errors
 
     def close(self) -> None:

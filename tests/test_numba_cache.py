@@ -51,8 +51,12 @@ store = Path(sys.argv[1])
 rolling_bonxai.warmup()
 after_warmup = cache_index()
 origin = np.array([0.05, 0.05, 0.05])
+pose = np.eye(4)
+pose[:3, 3] = origin
+pose.flags.writeable = False
 with rolling_bonxai.RollingOccupancyMap(rolling_params(store)) as rm:
-    rm.insert_point_cloud(ring_scan(origin, 1.2), origin)
+    # The sensor position as a node passes it: a column of a read-only 4x4 pose, strided.
+    rm.insert_point_cloud(ring_scan(origin, 1.2), pose[:3, 3])
     # Thousands of rays into new space (two marking threads, blocks made by the block
     # walk) and enough blocks to grow the hash table.
     rm.insert_point_cloud(ring_scan(origin, 2.4, n=20_000, z_spread=1.5), origin)

@@ -188,7 +188,9 @@ def scan_endpoints(
         inv_resolution: 1 / voxel size, 1/m.
     """
     cloud = as_points(points)
-    sensor = np.asarray(origin, dtype=np.float64).reshape(-1)
+    # A copy: a pose's column is strided and may be read-only, and either would make numba
+    # compile the kernel again for that layout, in the middle of a first scan.
+    sensor = np.array(origin, dtype=np.float64).reshape(-1)
     if sensor.shape != (3,) or not np.all(np.isfinite(sensor)):
         raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
     if not (np.isfinite(max_range) and max_range > 0):

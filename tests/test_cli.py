@@ -254,3 +254,18 @@ def test_replay_sigterm_saves_everything(tmp_path: Path) -> None:
     assert "stopped by SIGTERM" in stdout
     report = inspect_chunks(store)
     assert report.chunks and all(c.integrity == "ok" for c in report.chunks)
+
+
+def test_replay_warns_once_when_nothing_will_be_saved(tmp_path: Path) -> None:
+    """Without I/O the replay's note says nothing will be saved. With a folder set but I/O
+    off the map warns itself, naming the folder, so the note is not printed twice."""
+    from rolling_bonxai.replay import startup_warnings
+
+    def nothing_saved(params: RollingParams) -> bool:
+        return any("nothing will be saved" in note for note in startup_warnings(params))
+
+    folder = {"rolling.storage.full_save_folder_path": str(tmp_path / "m")}
+    assert nothing_saved(RollingParams())
+    assert not nothing_saved(RollingParams().with_overrides(**folder))
+    io_on = {**folder, "rolling.asyncio.enable_io": True}
+    assert not nothing_saved(RollingParams().with_overrides(**io_on))

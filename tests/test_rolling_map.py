@@ -164,6 +164,26 @@ def test_sliding_window_without_io_forgets() -> None:
         assert rm.store is None
 
 
+def test_a_folder_without_io_is_warned_of_once_the_map_is_made(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A folder set with ``enable_io`` left false (its default) would keep nothing: an
+    ordinary mistake that loses the whole map, so the map says so when it is made. A
+    sliding window chosen on purpose (no folder) and a map with I/O say nothing."""
+    folder = tmp_path / "my_map"
+    forgetful = rolling_params(
+        None, overrides={"rolling.storage.full_save_folder_path": str(folder)}
+    )
+    cases = [(forgetful, True), (rolling_params(None), False), (rolling_params(folder), False)]
+    for params, warned in cases:
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="rolling_bonxai.rolling_map"):
+            RollingOccupancyMap(params).close()
+        said = f"nothing will be saved to {folder}" in caplog.text
+        assert said == warned, (params.rolling.storage.target, caplog.text)
+        assert ("enable_io is false" in caplog.text) == warned
+
+
 def test_empty_cloud_moves_the_window_without_touching_cells(store_root: Path) -> None:
     with RollingOccupancyMap(rolling_params(store_root)) as rm:
         stats = rm.insert_point_cloud(np.zeros((0, 3)), (0.0, 0.0, 0.0))

@@ -85,7 +85,8 @@ def is_scan_folder(path: Path) -> bool:
 def startup_warnings(params: RollingParams) -> list[str]:
     """What a user should know before a run: nothing saved, a window smaller than the range."""
     notes = []
-    if not params.rolling.asyncio.enable_io:
+    # With a folder set but I/O off, the map itself warns when it is made (rolling_map).
+    if not params.rolling.asyncio.enable_io and not params.rolling.storage.target.strip():
         notes.append(
             "warning: nothing will be saved: rolling.asyncio.enable_io is false, so chunks "
             "leaving the window are forgotten; pass --out DIR to keep the map"

@@ -294,6 +294,12 @@ class RollingOccupancyMap:
         prepare_window(self._policy, _search_radius(self._policy, (0, 0, 0)))
         self._store: ChunkStore | None = None
         self._io: ChunkIO | None = None
+        if not p.rolling.asyncio.enable_io and p.rolling.storage.target.strip():
+            log.warning(
+                "nothing will be saved to %s: rolling.asyncio.enable_io is false, so chunks "
+                "that leave the window are forgotten; set it to true to keep them",
+                p.rolling.storage.target.strip(),
+            )
         if p.rolling.asyncio.enable_io:
             options = self._map.options
             self._store = open_store(

@@ -13,12 +13,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from rolling_bonxai._idle import THREAD_NAME
+from rolling_bonxai._idle import THREAD_NAME, IdleWorker
 from rolling_bonxai.config import RollingParams, params_from_dict
 from rolling_bonxai.errors import StorageError
 from rolling_bonxai.grid.bonxai_format import decode_cells
@@ -346,3 +347,39 @@ def test_close_saves_everything_then_raises_an_error_of_the_thread(
         rm.close()
     rm.close()  # idempotent, raised once
     assert_on_disk(rm, before)
+
+
+def test_signal_stop_never_waits_for_the_worker_s_lock() -> None:
+    """A map's finalizer may run during interpreter shutdown, when a frozen daemon thread can
+    hold the worker's lock: ``signal_stop`` must return at once all the same, and still stop
+    the worker."""
+
+    class Owner:
+        def step(self) -> Literal["idle"]:
+            return "idle"
+
+    owner = Owner()  # the worker holds its step weakly
+    worker = IdleWorker(owner.step, poll_s=0.01)
+    held, release = threading.Event(), threading.Event()
+
+    def hold_the_lock() -> None:
+        with worker._changed:
+            held.set()
+            release.wait(HANG_S)
+
+    holder = threading.Thread(target=hold_the_lock, daemon=True)
+    holder.start()
+    assert held.wait(HANG_S)
+    returned = threading.Event()
+
+    def stop() -> None:
+        worker.signal_stop()
+        returned.set()
+
+    threading.Thread(target=stop, daemon=True).start()
+    try:
+        assert returned.wait(2.0), "signal_stop waited for a lock another thread holds"
+        assert worker.yield_requested  # stopped: the thread ends at its next look
+    finally:
+        release.set()
+        holder.join(HANG_S)

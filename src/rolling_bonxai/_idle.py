@@ -101,10 +101,18 @@ class IdleWorker:
             thread.join()
 
     def signal_stop(self) -> None:
-        """Ask the thread to end without waiting for it (for ``__del__``)."""
-        with self._changed:
-            self._stopped = True
-            self._changed.notify_all()
+        """Ask the thread to end without waiting for it or for its lock (for ``__del__``).
+
+        A finalizer may run while Python shuts down, when a frozen daemon thread may hold
+        the lock: taking it would hang the process. The flag alone ends the thread at its
+        next look (the map it serves is gone by then anyway).
+        """
+        self._stopped = True
+        if self._changed.acquire(blocking=False):
+            try:
+                self._changed.notify_all()
+            finally:
+                self._changed.release()
 
     def _start_locked(self) -> None:
         if self._error is not None or (self._thread is not None and self._thread.is_alive()):

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rolling_bonxai._at_exit import close_at_exit, forget_at_exit
 from rolling_bonxai._idle import IdleStep, IdleWorker
 from rolling_bonxai._interrupts import deferred_sigint
 from rolling_bonxai._rwlock import ReadWriteLock
@@ -356,6 +357,7 @@ class RollingOccupancyMap:
             self._policy.describe(),
             self._store.location if self._store is not None else "off (sliding window)",
         )
+        close_at_exit(self)  # a program that never closes it still saves its chunks
 
     # ------------------------------------------------------------------ locking
     @contextmanager
@@ -1327,6 +1329,7 @@ class RollingOccupancyMap:
         """
         if self._closed:
             return
+        forget_at_exit(self)
         with deferred_sigint():
             if self._idle is not None:
                 self._idle.stop()  # joined before the final flush; it never starts again

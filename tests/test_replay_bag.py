@@ -166,6 +166,19 @@ def test_cli_truncated_bag_is_a_clear_error_and_leaves_no_store(tmp_path: Path) 
     assert not _cells(store)
 
 
+def test_cli_start_past_the_last_cloud_is_refused_before_the_store_is_made(
+    tmp_path: Path,
+) -> None:
+    bag = write_bag(tmp_path / "in", make_scene(n_clouds=3), "mcap")
+    store = tmp_path / "store"
+    result = runner.invoke(app, replay_args(bag, store, "--start", "7"))
+    assert result.exit_code == 2
+    assert "start 7 is outside the bags, which hold 3 clouds on /points" in result.output
+    assert not store.exists()
+    done = runner.invoke(app, replay_args(bag, store, "--start", "3"))  # a finished run
+    assert done.exit_code == 0, done.output
+
+
 def test_cli_bag_without_tf_is_refused_before_the_store_is_made(tmp_path: Path) -> None:
     bag = write_bag(tmp_path / "in", make_scene(n_clouds=3), "mcap", topics=["/points"])
     store = tmp_path / "store"

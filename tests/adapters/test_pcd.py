@@ -14,6 +14,7 @@ from rolling_bonxai.adapters import (
     read_pcd_fields,
     read_pcd_header,
 )
+from rolling_bonxai.adapters.pcd import ScanFolderSource
 from rolling_bonxai.types import FloatArray
 from tests.conftest import SHARED
 
@@ -189,3 +190,18 @@ def test_real_avia_scan() -> None:
     # the first pose is about identity; the Avia looks along +x
     assert np.linalg.norm(scan.world_from_body - np.eye(4)) < 0.1
     assert np.median(xyz[:, 0]) > 1.0
+
+
+def test_a_start_past_the_last_scan_is_refused_with_the_scan_count(tmp_path: Path) -> None:
+    """A resumed run with a mistyped ``--start`` maps nothing: it must say so, not report an
+    empty run as a success. ``start`` equal to the count (a finished run resumed) is fine."""
+    (tmp_path / "Scans").mkdir()
+    for i in range(3):
+        _write_binary(tmp_path / "Scans" / f"{i:06d}.pcd", _cloud(10 + i))
+    _write_poses(tmp_path / "optimized_poses.txt", _poses(3))
+    dataset = ScanDataset(tmp_path, frame="body")
+    assert ScanFolderSource(dataset, start=3).total_frames == 0
+    assert ScanFolderSource(dataset, start=1).total_frames == 2
+    for start in (4, 1000, -1):
+        with pytest.raises(ValueError, match=r"which has 3 scans: give 0 \.\. 3"):
+            ScanFolderSource(dataset, start=start)

@@ -48,8 +48,13 @@ class BagCloudSource:
     offline = True
 
     def __init__(self, bag: BagSource, *, start: int = 0, max_clouds: int | None = None) -> None:
-        if start < 0:
-            raise ValueError(f"start must be >= 0, got {start}")
+        clouds = bag.cloud_count()
+        if not 0 <= start <= clouds:
+            raise ValueError(
+                f"start {start} is outside the bags, which hold {clouds} clouds on "
+                f"{bag.cloud_topic}: give 0 .. {clouds} (to resume a run, the number of "
+                "clouds it mapped)"
+            )
         self.bag = bag
         self.start = start
         self.max_clouds = max_clouds

@@ -464,10 +464,13 @@ class ScanFolderSource:
     ) -> None:
         if dataset.frame != "body":
             raise ValueError("ScanFolderSource needs a dataset opened with frame='body'")
-        if start < 0:
-            raise ValueError(f"start must be >= 0, got {start}")
+        if not 0 <= start <= len(dataset):
+            raise ValueError(
+                f"start {start} is outside {dataset.folder}, which has {len(dataset)} scans: "
+                f"give 0 .. {len(dataset)} (to resume a run, the number of scans it mapped)"
+            )
         self.dataset = dataset
-        self.start = min(start, len(dataset))
+        self.start = start
         stop = len(dataset) if max_scans is None else min(len(dataset), self.start + max_scans)
         self.stop = stop
         self.frame_id = frame_id

@@ -269,3 +269,38 @@ def test_replay_warns_once_when_nothing_will_be_saved(tmp_path: Path) -> None:
     assert not nothing_saved(RollingParams().with_overrides(**folder))
     io_on = {**folder, "rolling.asyncio.enable_io": True}
     assert not nothing_saved(RollingParams().with_overrides(**io_on))
+
+
+def test_the_progress_bar_appears_with_the_first_scan_not_before() -> None:
+    """An error before the first scan (a bad --start, an unreadable bag) is printed alone,
+    not under an empty progress bar."""
+    import io
+
+    from rich.console import Console
+
+    from rolling_bonxai.cli import _ProgressBar
+    from rolling_bonxai.pipeline.run import ScanReport
+
+    out = io.StringIO()
+    console = Console(file=out, force_terminal=True, width=120)
+    with _ProgressBar(console, enabled=True):
+        pass
+    assert out.getvalue() == ""
+    report = ScanReport(
+        scan=1,
+        total_scans=2,
+        distance_m=1.0,
+        total_distance_m=2.0,
+        points=100,
+        points_per_s=1e4,
+        insert_ms=1.0,
+        active_chunks=3,
+        pending_saves=0,
+    )
+    with _ProgressBar(console, enabled=True) as bar:
+        bar.update(report)
+    assert "scans" in out.getvalue() and "3 chunks active" in out.getvalue()
+    quiet = io.StringIO()
+    with _ProgressBar(Console(file=quiet, force_terminal=True), enabled=False) as bar:
+        bar.update(report)
+    assert quiet.getvalue() == ""

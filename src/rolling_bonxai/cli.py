@@ -182,51 +182,56 @@ class _StopSignals:
 
 
 class _ProgressBar:
-    """A rich progress bar fed by ``ScanReport`` callbacks (disabled with ``--quiet``)."""
+    """A rich progress bar fed by ``ScanReport`` callbacks (disabled with ``--quiet``).
+
+    It appears with the first report, so an error before the first scan (a bad ``--start``,
+    an unreadable bag) is not drawn under an empty bar.
+    """
 
     def __init__(self, console: Console, enabled: bool) -> None:
         self._console = console
         self._enabled = enabled
-        self._progress: Progress | None = None
-        self._task: TaskID | None = None
+        self._bar: tuple[Progress, TaskID] | None = None
 
     def __enter__(self) -> _ProgressBar:
-        if self._enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._progress = Progress(
-                TextColumn("[bold]scans"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[distance]}"),
-                TextColumn("{task.fields[rate]}"),
-                TextColumn("{task.fields[chunks]}"),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-                console=self._console,
-            )
-            self._progress.__enter__()
-            self._task = self._progress.add_task(
-                "scans", total=None, distance="", rate="", chunks=""
-            )
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._progress is not None:
-            self._progress.__exit__(None, None, None)
+        if self._bar is not None:
+            self._bar[0].__exit__(None, None, None)
+
+    def _start(self) -> tuple[Progress, TaskID]:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        progress = Progress(
+            TextColumn("[bold]scans"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[distance]}"),
+            TextColumn("{task.fields[rate]}"),
+            TextColumn("{task.fields[chunks]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=self._console,
+        )
+        progress.__enter__()
+        return progress, progress.add_task("scans", total=None, distance="", rate="", chunks="")
 
     def update(self, report: ScanReport) -> None:
-        if self._progress is None or self._task is None:
+        if not self._enabled:
             return
-        self._progress.update(
-            self._task,
+        if self._bar is None:
+            self._bar = self._start()
+        progress, task = self._bar
+        progress.update(
+            task,
             completed=report.scan,
             total=report.total_scans,
             distance=f"{report.distance_m:,.0f}/{report.total_distance_m:,.0f} m",

@@ -107,3 +107,25 @@ def test_inspect_draws_a_png_of_the_store(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert png.stat().st_size > 5_000
+
+
+def test_export_takes_the_format_from_the_suffix_and_refuses_a_mismatch(tmp_path: Path) -> None:
+    """``--out map.pcd`` used to write a PLY under that name, which no PCD reader opens."""
+    root = tmp_path / "chunks"
+    _small_store(root)
+    for suffix, magic in ((".pcd", b"# .PCD"), (".ply", b"ply\n")):
+        out = tmp_path / f"map{suffix}"
+        result = runner.invoke(app, ["export", str(root), "--out", str(out), "--ascii"])
+        assert result.exit_code == 0, result.output
+        assert out.read_bytes().startswith(magic)
+    refused = [
+        (["--out", str(tmp_path / "map.xyz")], "cannot tell the format of"),
+        (["--out", str(tmp_path / "other.pcd"), "--format", "ply"], "names a .pcd file"),
+    ]
+    for args, said in refused:
+        result = runner.invoke(app, ["export", str(root), *args])
+        assert result.exit_code == 2 and said in result.output, result.output
+    assert not (tmp_path / "map.xyz").exists() and not (tmp_path / "other.pcd").exists()
+    explicit = tmp_path / "map.bin"  # an unknown suffix is fine with --format
+    result = runner.invoke(app, ["export", str(root), "--out", str(explicit), "--format", "pcd"])
+    assert result.exit_code == 0 and explicit.read_bytes().startswith(b"# .PCD")

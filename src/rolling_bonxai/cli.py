@@ -839,6 +839,26 @@ class ExportFormat(StrEnum):
     bonxai = "bonxai"
 
 
+def _export_format(out: Path, fmt: ExportFormat | None) -> ExportFormat:
+    """The format ``--format`` names, else the one ``out``'s suffix names.
+
+    A PLY written to ``map.pcd`` opens nowhere: a suffix that names another format than
+    ``--format`` is refused, and so is an unknown suffix without ``--format``.
+    """
+    by_suffix = {f".{f.value}": f for f in ExportFormat}.get(out.suffix.lower())
+    if fmt is None:
+        if by_suffix is None:
+            known = ", ".join(f".{f.value}" for f in ExportFormat)
+            raise _fail(f"cannot tell the format of {out} from its suffix ({known}): give --format")
+        return by_suffix
+    if by_suffix is not None and by_suffix is not fmt:
+        raise _fail(
+            f"--out {out} names a .{by_suffix.value} file but --format is {fmt.value}: "
+            "change one of them"
+        )
+    return fmt
+
+
 @app.command(short_help="A store as PLY / PCD, or an upstream Bonxai file.")
 def export(
     store: Annotated[
@@ -850,13 +870,15 @@ def export(
     ],
     out: Annotated[Path, typer.Option(help="File to write.")] = Path("map.ply"),
     fmt: Annotated[
-        ExportFormat,
+        ExportFormat | None,
         typer.Option(
             "--format",
             help="ply or pcd: voxel centres as a point cloud; bonxai: one upstream Bonxai "
-            "ProbabilisticMap grid file (what upstream C++ Bonxai reads).",
+            "ProbabilisticMap grid file (what upstream C++ Bonxai reads). Default: from the "
+            "--out suffix (.ply, .pcd or .bonxai).",
+            show_default=False,
         ),
-    ] = ExportFormat.ply,
+    ] = None,
     binary: Annotated[
         bool, typer.Option("--binary/--ascii", help="Binary (little-endian) or ASCII PLY/PCD.")
     ] = True,
@@ -885,6 +907,7 @@ def export(
     from rolling_bonxai.export import export_store, export_upstream
 
     console = _stdout()
+    fmt = _export_format(out, fmt)
     with _mapped_errors(), _store_as_folder(store) as folder:
         box = _parse_bbox(bbox) if bbox is not None else None
         if fmt is ExportFormat.bonxai:

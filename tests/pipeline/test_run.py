@@ -123,3 +123,22 @@ def test_a_stop_request_ends_between_clouds_and_saves(tmp_path: Path) -> None:
     assert summary.interrupted
     assert summary.scans == 5
     assert chunk_bytes(root)
+
+
+def test_a_height_band_that_drops_most_of_the_first_cloud_is_warned_of(tmp_path: Path) -> None:
+    """A band meant for another frame leaves the map empty; a count in the summary is easy
+    to miss, so the run says so after the first cloud. The default band says nothing."""
+    far_band: dict[str, object] = {
+        "occupancy.occupancy_min_z": 100.0,
+        "occupancy.occupancy_max_z": 101.0,
+    }
+    no_band: dict[str, object] = {}
+    for overrides, warned in ((far_band, True), (no_band, False)):
+        notes: list[str] = []
+        params = rolling_params(tmp_path / f"s{warned}", overrides=overrides)
+        summary, _ = run_mapping(LoopSource(), ServerCore(params), notify=notes.append)
+        band = [n for n in notes if "outside the height band" in n]
+        assert len(band) == int(warned), notes
+        if warned:
+            assert "100% of the first cloud's points" in band[0] and "100 .. 101 m" in band[0]
+            assert summary.points_outside_z == summary.points > 0

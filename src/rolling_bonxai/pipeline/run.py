@@ -340,6 +340,7 @@ def run_mapping(
                     if not warned_window:
                         warned_window = True
                         _warn_window(core, result, notify)
+                        _warn_height_band(core, result, notify)
                     if on_scan is not None:
                         on_scan(recorder.report(core, source.total_frames, total_distance_m))
                 if on_cloud is not None:
@@ -356,6 +357,30 @@ def run_mapping(
     finally:
         recorder.close()
     return recorder.summary(core, interrupted), recorder
+
+
+_MOSTLY_OUTSIDE_Z = 0.5  # share of a first cloud outside the height band worth a warning
+
+
+def _warn_height_band(core: ServerCore, result: CloudResult, notify: Notify) -> None:
+    """Say so when most of the first cloud lies outside the height band (map frame).
+
+    A band written for the sensor's frame, or with its bounds the wrong way round in
+    sign, leaves an empty map and nothing but a count in the summary to show for it.
+    """
+    update = result.update
+    if update is None or update.points_in == 0:
+        return
+    share = update.points_outside_z / update.points_in
+    if share < _MOSTLY_OUTSIDE_Z:
+        return
+    occupancy = core.params.occupancy
+    notify(
+        f"warning: {share:.0%} of the first cloud's points lie outside the height band "
+        f"occupancy.occupancy_min_z .. occupancy_max_z ({occupancy.occupancy_min_z:g} .. "
+        f"{occupancy.occupancy_max_z:g} m, map frame {core.params.frame_id}) and are "
+        "ignored: check the band"
+    )
 
 
 def _warn_window(core: ServerCore, result: CloudResult, notify: Notify) -> None:
